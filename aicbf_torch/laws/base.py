@@ -1,0 +1,148 @@
+"""Common machinery of the learning laws: a manual ``torch.optim.Optimizer`` step per agent."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from ..exceptions import ConfigError, ShapeError
+from ..observers.bank import ObserverBank
+
+
+@dataclass
+class LawStepResult:
+    """What one law step did, per scenario and agent.
+
+    Attributes:
+        objective_before: ``J`` before the step, ``(B, N)``.
+        objective_after: ``J`` after the last update, ``(B, N)``.
+        iterations: updates applied to each agent, ``(B, N)`` int.
+        skipped: True when no output derivative was available yet (first sample).
+    """
+
+    objective_before: torch.Tensor
+    objective_after: torch.Tensor
+    iterations: torch.Tensor
+    skipped: bool = False
+
+
+class ObserverLaw(torch.optim.Optimizer):
+    """A gradient law ``theta' = -alpha dJ/dtheta`` integrated over one control step ``dt``.
+
+    Subclasses define the objective through :meth:`evaluate`, which returns ``J (B, N)`` and
+    ``dJ/dN (B, N, n)`` (the gradient with respect to the network output, ``zhat`` held fixed,
+    "static" gradient); the parameter gradient is the approximator's vector-Jacobian product,
+    in closed form for linear-in-W networks, by autograd otherwise.
+
+    ``step(y=..., y_dot=...)`` runs Algorithm 1's inner loop: while ``J_i > delta_th`` and fewer
+    than ``max_iters`` updates, ``theta_i <- theta_i - alpha dt dJ_i/dtheta_i``; agents below the
+    threshold are left alone. ``step(closure)`` instead minimises a user objective
+    ``closure() -> J (B, N)`` by autograd with the same masking.
+    """
+
+    needs_output_derivative = True
+
+    def __init__(
+        self,
+        bank: ObserverBank,
+        alpha: float,
+        dt: float,
+        delta_th: float = 0.0,
+        max_iters: int = 1,
+    ) -> None:
+        if not alpha > 0:
+            raise ConfigError(f"alpha (learning rate) must be > 0, got {alpha}")
+        if not dt > 0:
+            raise ConfigError(f"dt (control step) must be > 0, got {dt}")
+        if not delta_th >= 0:
+            raise ConfigError(f"delta_th (objective threshold) must be >= 0, got {delta_th}")
+        if int(max_iters) != max_iters or max_iters < 1:
+            raise ConfigError(f"max_iters must be a positive integer, got {max_iters!r}")
+        params = [p for p in bank.approximator.parameters() if p.requires_grad]
+        if not params:
+            raise ConfigError("the observer's approximator has no trainable parameters")
+        for p in params:
+            if tuple(p.shape[:2]) != (bank.batch, bank.n_agents):
+                raise ShapeError(
+                    f"approximator parameter of shape {tuple(p.shape)} lacks the leading (B, N) = "
+                    f"{(bank.batch, bank.n_agents)} dimensions the laws update per agent"
+                )
+        super().__init__(params, dict(alpha=float(alpha), dt=float(dt), delta_th=float(delta_th),
+                                      max_iters=int(max_iters)))
+        self.bank = bank
+
+    # -- objective ---------------------------------------------------------------------------
+    def evaluate(self, y: torch.Tensor, y_dot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``J (B, N)`` and ``dJ/dN (B, N, n)`` at the bank's current estimates and weights."""
+        raise NotImplementedError
+
+    def extra_update(self, y: torch.Tensor, mask: torch.Tensor) -> None:
+        """Hook for terms beyond the gradient (e.g. e-modification); ``mask`` is ``(B, N)`` bool."""
+
+    # -- step --------------------------------------------------------------------------------
+    @torch.no_grad()
+    def step(
+        self,
+        closure: Callable[[], torch.Tensor] | None = None,
+        *,
+        y: torch.Tensor | None = None,
+        y_dot: torch.Tensor | None = None,
+    ) -> LawStepResult:
+        group = self.param_groups[0]
+        rate = group["alpha"] * group["dt"]
+        if closure is not None:
+            return self._step_closure(closure, rate, group)
+        if y is None:
+            raise ConfigError("step() needs the measurement y (B, N, p), or a closure")
+        self.bank.check_measurement(y)
+        if y_dot is None:
+            if self.needs_output_derivative:
+                J, _ = self.evaluate(y, torch.zeros_like(y))
+                return LawStepResult(J, J, torch.zeros_like(J, dtype=torch.long), skipped=True)
+            y_dot = torch.zeros_like(y)
+        self.bank.check_finite("output derivative y_dot", y_dot)
+        zhat = self.bank.zhat
+        J, dJ_dN = self.evaluate(y, y_dot)
+        J0 = J
+        iterations = torch.zeros_like(J, dtype=torch.long)
+        for _ in range(group["max_iters"]):
+            mask = J > group["delta_th"]  # (B, N)
+            if not bool(mask.any()):
+                break
+            grads = self.bank.approximator.vjp(zhat, dJ_dN)
+            self._apply(group["params"], grads, mask, rate)
+            self.extra_update(y, mask)
+            iterations += mask.long()
+            J, dJ_dN = self.evaluate(y, y_dot)
+        return LawStepResult(J0, J, iterations)
+
+    def _step_closure(self, closure: Callable[[], torch.Tensor], rate: float, group: dict) -> LawStepResult:
+        params = group["params"]
+        J0 = J = None
+        iterations = None
+        for _ in range(group["max_iters"]):
+            with torch.enable_grad():
+                J = closure()
+                if J0 is None:
+                    J0 = J.detach()
+                    iterations = torch.zeros_like(J0, dtype=torch.long)
+                if tuple(J.shape) != (self.bank.batch, self.bank.n_agents):
+                    raise ShapeError(f"the closure must return J of shape (B, N), got {tuple(J.shape)}")
+                mask = J.detach() > group["delta_th"]
+                if not bool(mask.any()):
+                    break
+                grads = torch.autograd.grad(J.sum(), params, allow_unused=True)
+            grads = [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads, strict=True)]
+            self._apply(params, grads, mask, rate)
+            iterations += mask.long()
+        with torch.enable_grad():
+            J_after = closure().detach()
+        return LawStepResult(J0, J_after, iterations)
+
+    @staticmethod
+    def _apply(params: list[torch.Tensor], grads: list[torch.Tensor], mask: torch.Tensor, rate: float) -> None:
+        for p, g in zip(params, grads, strict=True):
+            m = mask.reshape(*mask.shape, *([1] * (p.ndim - 2))).to(p.dtype)
+            p.sub_(rate * m * g)

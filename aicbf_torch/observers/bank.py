@@ -1,0 +1,125 @@
+"""The bank of NN adaptive observers, eq. (12), for B scenarios and N external agents."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..exceptions import MeasurementError, ShapeError
+from .approximators import Approximator
+from .design import (
+    as_matrix,
+    check_hurwitz,
+    check_observable,
+    check_system_shapes,
+    has_full_column_rank,
+    place_observer_gain,
+    warn_if_output_hides_states,
+)
+
+
+class ObserverBank(nn.Module):
+    """N adaptive observers per scenario, B scenarios, one batched computation.
+
+    ``zhat' = A zhat + N_theta(zhat) + H (y - C zhat)``, ``yhat = C zhat``  (eq. 12)
+
+    Args:
+        A: ``(n, n)`` Hurwitz matrix of the observer model (3).
+        C: ``(p, n)`` output matrix; ``(C, A)`` must be observable.
+        approximator: the function approximator, parameters shaped ``(B, N, ...)``.
+        H: ``(n, p)`` observer gain with ``A - H C`` Hurwitz; or give ``poles`` instead.
+        poles: ``n`` eigenvalues for ``A - H C`` (pole placement) when ``H`` is not given.
+        zhat0: initial estimates ``(B, N, n)``; zeros when omitted.
+
+    Buffers: ``A, C, H, A_c = A - H C, C_pinv (n, p)``, ``zhat (B, N, n)``.
+    """
+
+    def __init__(
+        self,
+        A: object,
+        C: object,
+        approximator: Approximator,
+        H: object | None = None,
+        poles: object | None = None,
+        zhat0: torch.Tensor | None = None,
+    ) -> None:
+        super().__init__()
+        A_np, C_np = as_matrix("A", A), as_matrix("C", C)
+        check_system_shapes(A_np, C_np)
+        check_hurwitz("A", A_np)
+        check_observable(C_np, A_np)
+        if H is None and poles is None:
+            raise ShapeError("give the observer gain H (n, p) or the poles of A - H C (poles=[...])")
+        if H is not None and poles is not None:
+            raise ShapeError("give either H or poles, not both")
+        H_np = place_observer_gain(A_np, C_np, poles) if H is None else as_matrix("H", H)
+        n, p = check_system_shapes(A_np, C_np, H_np)
+        Ac = A_np - H_np @ C_np
+        check_hurwitz("A - H C", Ac)
+        warn_if_output_hides_states(C_np)
+        if approximator.state_dim != n:
+            raise ShapeError(f"the approximator has state_dim {approximator.state_dim}, A is ({n}, {n})")
+        self.state_dim, self.output_dim = n, p
+        self.batch, self.n_agents = approximator.batch, approximator.n_agents
+        self.full_column_rank = has_full_column_rank(C_np)
+        self.approximator = approximator
+        for name, value in (
+            ("A", A_np),
+            ("C", C_np),
+            ("H", H_np),
+            ("A_c", Ac),
+            ("C_pinv", np.linalg.pinv(C_np)),
+            ("A_c_inv", np.linalg.inv(Ac)),
+        ):
+            self.register_buffer(name, torch.as_tensor(value, dtype=torch.float64))
+        self.register_buffer("zhat", torch.zeros(self.batch, self.n_agents, n, dtype=torch.float64))
+        if zhat0 is not None:
+            self.reset(zhat0)
+
+    # -- state -------------------------------------------------------------------------------
+    def reset(self, zhat0: torch.Tensor) -> None:
+        """Set the estimates to ``zhat0`` (broadcast to ``(B, N, n)``)."""
+        zhat0 = torch.as_tensor(zhat0, dtype=self.zhat.dtype, device=self.zhat.device)
+        try:
+            value = zhat0.expand_as(self.zhat)
+        except RuntimeError:
+            raise ShapeError(
+                f"zhat0 of shape {tuple(zhat0.shape)} does not broadcast to (B, N, n) = {tuple(self.zhat.shape)}"
+            ) from None
+        self.check_finite("zhat0", value)
+        self.zhat.copy_(value)
+
+    # -- model -------------------------------------------------------------------------------
+    def rates(self, zhat: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Observer vector field ``zhat'`` ``(B, N, n)`` for estimates ``zhat`` and outputs ``y (B, N, p)``."""
+        innovation = y - zhat @ self.C.T  # (B, N, p)
+        return zhat @ self.A.T + self.approximator(zhat) + innovation @ self.H.T
+
+    def output(self, zhat: torch.Tensor | None = None) -> torch.Tensor:
+        """``yhat = C zhat`` ``(B, N, p)``."""
+        return (self.zhat if zhat is None else zhat) @ self.C.T
+
+    def output_error(self, y: torch.Tensor, zhat: torch.Tensor | None = None) -> torch.Tensor:
+        """``ytilde = y - C zhat`` ``(B, N, p)``."""
+        return y - self.output(zhat)
+
+    def weight_norms(self) -> torch.Tensor:
+        """``|W_i|`` per scenario and agent, ``(B, N)``."""
+        return self.approximator.weight_norms()
+
+    # -- checks ------------------------------------------------------------------------------
+    def check_measurement(self, y: torch.Tensor) -> None:
+        """Raise unless ``y`` is a finite ``(B, N, p)`` tensor."""
+        expected = (self.batch, self.n_agents, self.output_dim)
+        if tuple(y.shape) != expected:
+            raise ShapeError(f"measurement y has shape {tuple(y.shape)}, expected (B, N, p) = {expected}")
+        self.check_finite("measurement y", y)
+
+    @staticmethod
+    def check_finite(name: str, value: torch.Tensor) -> None:
+        if not bool(torch.isfinite(value).all()):
+            bad = (~torch.isfinite(value)).nonzero()[0].tolist()
+            raise MeasurementError(
+                f"{name} holds NaN or Inf (first at index {bad}); drop or repair the sample before the step"
+            )

@@ -1,0 +1,129 @@
+"""Config dataclasses that build an observer bank and its learning law (nanoGPT style)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+
+from ..exceptions import ConfigError
+from .approximators import build_approximator
+from .bank import ObserverBank
+
+# The paper's observer matrix (Sect. 5), state [px, py, vx, vy]: block [[-1, 2], [-1, -3]] acts on
+# (px, vx) and block [[-10, 12], [-7, -4]] on (py, vy)  [choice of method.md §5].
+PAPER_A = [
+    [-1.0, 0.0, 2.0, 0.0],
+    [0.0, -10.0, 0.0, 12.0],
+    [-1.0, 0.0, -3.0, 0.0],
+    [0.0, -7.0, 0.0, -4.0],
+]
+POSITIONS_C = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]]
+FULL_STATE_C = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+DEFAULT_POLES = [-3.0, -3.5, -4.0, -4.5]
+
+
+@dataclass
+class ObserverConfig:
+    """Everything that defines an observer bank but its batch size and initial estimates.
+
+    ``network`` is a registered name (``linear_in_w`` — the paper's — or ``mlp``); a user
+    ``nn.Module`` is passed to :meth:`build` instead. ``H`` or ``poles`` gives the gain; with
+    neither, ``DEFAULT_POLES`` are placed.
+    """
+
+    A: list[list[float]] = field(default_factory=lambda: [row[:] for row in PAPER_A])
+    C: list[list[float]] = field(default_factory=lambda: [row[:] for row in POSITIONS_C])
+    H: list[list[float]] | None = None
+    poles: list[float] | None = None
+    network: str = "linear_in_w"
+    activation: str = "tanh"
+    width: int = 32
+    depth: int = 1
+    feature_scale: float = 1.0
+    input_offset: list[float] | None = None
+    input_scale: list[float] | None = None
+    seed: int = 0
+
+    def network_options(self) -> dict:
+        options: dict = dict(
+            width=self.width,
+            activation=self.activation,
+            input_offset=self.input_offset,
+            input_scale=self.input_scale,
+            seed=self.seed,
+        )
+        if self.network == "mlp":
+            options["depth"] = self.depth
+        elif self.network == "linear_in_w":
+            if self.depth != 1:
+                raise ConfigError("depth applies to network='mlp'; the linear-in-W network has one layer")
+            options["feature_scale"] = self.feature_scale
+        return options
+
+    def build(
+        self,
+        batch: int,
+        n_agents: int,
+        zhat0: torch.Tensor | None = None,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+        module: nn.Module | None = None,
+    ) -> ObserverBank:
+        """An :class:`ObserverBank` for ``batch`` scenarios of ``n_agents`` agents.
+
+        ``module``: a user network ``(..., n) -> (..., n)`` replacing ``network``.
+        """
+        n = len(self.A)
+        network = module if module is not None else self.network
+        options = {} if module is not None else self.network_options()
+        approximator = build_approximator(network, batch, n_agents, n, **options)
+        poles = self.poles if (self.poles is not None or self.H is not None) else DEFAULT_POLES
+        bank = ObserverBank(self.A, self.C, approximator, H=self.H, poles=None if self.H is not None else poles)
+        bank = bank.to(dtype=dtype, device=device)
+        if zhat0 is not None:
+            bank.reset(zhat0)
+        return bank
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class LawConfig:
+    """The learning law and its output-derivative estimator.
+
+    ``name``: ``paper`` (eqs. 18-19) or ``static`` (refs. [26, 27]); ``alpha`` the learning rate;
+    ``delta_th`` and ``max_iters`` Algorithm 1's inner loop; ``rho`` the static law's
+    e-modification; ``derivative`` one of ``finite_difference``, ``filtered``, ``exact``.
+    ``alpha = 1e-4`` is the paper's printed value (``PAPER_ALPHA``); its time scale is not given
+    and it learns next to nothing in 10 s, so the default is larger (see docs/paper-mapping.md).
+    """
+
+    name: str = "paper"
+    alpha: float = 5.0
+    delta_th: float = 0.0
+    max_iters: int = 1
+    rho: float = 0.0
+    derivative: str = "finite_difference"
+    derivative_tau: float = 0.05
+
+    def build(self, bank: ObserverBank, dt: float):
+        """``(law, derivative_estimator)`` for ``bank`` and control step ``dt``."""
+        from ..laws import build_derivative, build_law
+
+        options: dict = dict(alpha=self.alpha, dt=dt, delta_th=self.delta_th, max_iters=self.max_iters)
+        if self.name == "static":
+            options["rho"] = self.rho
+        elif self.rho != 0.0:
+            raise ConfigError(f"rho (e-modification) applies to law='static', not to law={self.name!r}")
+        law = build_law(self.name, bank, **options)
+        extra = {"tau": self.derivative_tau} if self.derivative == "filtered" else {}
+        return law, build_derivative(self.derivative, dt, **extra)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PAPER_ALPHA = 1e-4
