@@ -1,0 +1,287 @@
+"""The safety controller: barrier rows + CLF row + input box -> one QP per scenario per step.
+
+:class:`SafetyController` ties a local model, a nominal controller, a barrier (by name or a user
+function), a class-K function, a CLF and :class:`~aicbf_torch.control.qp.CbfClfQP` together.
+The infeasibility policy is the QP's (see :mod:`aicbf_torch.control.qp`): hard rows ->
+slack on the barrier rows (``cbf_relaxed``) -> ``fallback`` input (``failed_fallback``). The
+controller counts every such scenario-step (:class:`ControllerCounters`, for the run summary) and
+warns once per kind and controller.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import torch
+
+from ..barriers.base import Barrier, as_barrier
+from ..barriers.class_k import make_class_k
+from ..barriers.library import make_barrier
+from ..barriers.lie import BarrierRows, barrier_rows
+from ..barriers.margin import estimation_margin, estimation_margin_rate
+from ..barriers.validation import check_finite, check_shape, check_tensor
+from ..dynamics.base import ControlAffine
+from ..exceptions import ConfigError, ShapeError
+from .clf import CLF, CLFS, CLFTerms
+from .config import ControllerConfig
+from .fallback import FallbackPolicy
+from .nominal import NominalController
+from .qp import CbfClfQP, QPResult, QPStatus
+
+
+@dataclass
+class ControllerCounters:
+    """Running counts over all steps (a scenario-step is one scenario in one step).
+
+    Attributes:
+        steps: calls of :meth:`SafetyController.step`.
+        scenario_steps: scenario-steps solved.
+        cbf_relaxed_steps: scenario-steps where the hard QP failed and the slack QP was used.
+        qp_failures: scenario-steps where the slack QP failed too and the fallback was applied.
+    """
+
+    steps: int = 0
+    scenario_steps: int = 0
+    cbf_relaxed_steps: int = 0
+    qp_failures: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+class SafetyController:
+    """CLF-CBF QP controller (eq. 38) for B scenarios with N external agents each.
+
+    Args:
+        dynamics: the local model (``f``, ``g``).
+        nominal: the nominal controller, holding the destination.
+        config: settings (default :class:`ControllerConfig`).
+        barrier: overrides ``config.barrier``: a :class:`Barrier` or a one-pair function
+            ``h(x: (n,), zhat: (n,), margin: ()) -> ()``.
+        clf: overrides ``config.clf``.
+    """
+
+    def __init__(
+        self,
+        dynamics: ControlAffine,
+        nominal: NominalController,
+        config: ControllerConfig | None = None,
+        *,
+        barrier: Barrier | Callable[..., torch.Tensor] | None = None,
+        clf: CLF | None = None,
+    ) -> None:
+        self.config = cfg = config or ControllerConfig()
+        self.dynamics = dynamics
+        self.nominal = nominal
+        m = dynamics.input_dim
+        if getattr(nominal, "input_dim", m) != m:
+            raise ConfigError(f"nominal controller has {nominal.input_dim} inputs, the dynamics {m}")
+        alpha1 = make_class_k(cfg.hocbf_class_k, cfg.hocbf_gain)
+        if barrier is None:
+            self.barrier = make_barrier(
+                cfg.barrier,
+                r_min=cfg.r_min,
+                alpha1=alpha1,
+                position_indices=cfg.position_indices,
+                velocity_indices=cfg.velocity_indices,
+            )
+        else:
+            self.barrier = as_barrier(barrier)
+        self.class_k = make_class_k(cfg.class_k, cfg.class_k_gain)
+        self.clf = clf if clf is not None else CLFS.get(cfg.clf)(dynamics, nominal)
+        bound = getattr(self.clf, "rate_bound", None)
+        if bound is not None and cfg.clf_rate > bound * (1 + 1e-9):
+            warnings.warn(
+                f"ControllerConfig.clf_rate = {cfg.clf_rate} exceeds the rate {bound:.4g} that the nominal "
+                f"closed loop meets for this CLF, so delta > 0 even without a safety conflict; "
+                f"use clf_rate <= {bound:.4g}",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        self.qp = CbfClfQP(
+            m,
+            p=cfg.p,
+            solver=cfg.solver,
+            slack_weight=cfg.slack_weight,
+            u_min=cfg.u_min,
+            u_max=cfg.u_max,
+            solver_options=cfg.solver_options,
+            active_tol=cfg.active_tol,
+        )
+        self.fallback = FallbackPolicy(
+            cfg.fallback,
+            m,
+            brake_gain=cfg.brake_gain,
+            velocity_indices=cfg.velocity_indices,
+            u_min=self.qp.u_min,
+            u_max=self.qp.u_max,
+        )
+        self.counters = ControllerCounters()
+        self._warned: set[QPStatus] = set()
+
+    def reset(self) -> None:
+        """Zero the counters and forget the last safe inputs (start of a new run)."""
+        self.counters = ControllerCounters()
+        self.fallback.reset()
+        self._warned.clear()
+
+    def summary(self) -> dict[str, int]:
+        """The counters as a dict, for the run summary."""
+        return self.counters.as_dict()
+
+    def _check_inputs(
+        self,
+        x: torch.Tensor,
+        zhat: torch.Tensor,
+        zhat_dot: torch.Tensor,
+        ytilde: torch.Tensor,
+        ytilde_dot: torch.Tensor | None,
+        zhat_ddot: torch.Tensor | None,
+    ) -> None:
+        n = self.dynamics.state_dim
+        check_tensor("x", x)
+        if x.ndim != 2 or x.shape[1] != n:
+            raise ShapeError(f"x has shape {tuple(x.shape)}, expected (B, {n})")
+        check_tensor("zhat", zhat)
+        if zhat.ndim != 3:
+            raise ShapeError(f"zhat has shape {tuple(zhat.shape)}, expected (B, N, {n})")
+        B, N = x.shape[0], zhat.shape[1]
+        check_shape("zhat", zhat, (B, N, n), "(B, N, n)")
+        check_shape("zhat_dot", check_tensor("zhat_dot", zhat_dot), (B, N, n), "(B, N, n)")
+        check_tensor("ytilde", ytilde)
+        if ytilde.ndim != 3 or ytilde.shape[:2] != (B, N):
+            raise ShapeError(f"ytilde has shape {tuple(ytilde.shape)}, expected ({B}, {N}, p)")
+        named = {"x": x, "zhat": zhat, "zhat_dot": zhat_dot, "ytilde": ytilde}
+        if ytilde_dot is not None:
+            check_shape("ytilde_dot", check_tensor("ytilde_dot", ytilde_dot), tuple(ytilde.shape), "(B, N, p)")
+            named["ytilde_dot"] = ytilde_dot
+        if zhat_ddot is not None:
+            check_shape("zhat_ddot", check_tensor("zhat_ddot", zhat_ddot), (B, N, n), "(B, N, n)")
+            named["zhat_ddot"] = zhat_ddot
+        for name, t in named.items():
+            if t.dtype != x.dtype or t.device != x.device:
+                raise ShapeError(f"{name} is {t.dtype} on {t.device} but x is {x.dtype} on {x.device}")
+            check_finite(name, t)
+
+    def rows(
+        self,
+        x: torch.Tensor,
+        zhat: torch.Tensor,
+        zhat_dot: torch.Tensor,
+        ytilde: torch.Tensor,
+        ytilde_dot: torch.Tensor | None = None,
+        *,
+        zhat_ddot: torch.Tensor | None = None,
+    ) -> tuple[BarrierRows, CLFTerms, torch.Tensor, torch.Tensor]:
+        """Barrier rows, CLF terms, ``f(x)`` ``(B, n)`` and ``g(x)`` ``(B, n, m)`` (inputs as in :meth:`step`)."""
+        cfg = self.config
+        self._check_inputs(x, zhat, zhat_dot, ytilde, ytilde_dot, zhat_ddot)
+        if cfg.margin_rate and ytilde_dot is None and self.barrier.produces_rows and self.barrier.uses_margin:
+            raise ConfigError(
+                "ControllerConfig.margin_rate is on but no ytilde_dot was given; pass the observer's "
+                "ytilde' estimate or set margin_rate=False"
+            )
+        x, zhat, zhat_dot, ytilde = x.detach(), zhat.detach(), zhat_dot.detach(), ytilde.detach()
+        f, g = self.dynamics.f(x), self.dynamics.g(x)  # (B, n), (B, n, m)
+        check_finite("f(x)", f)
+        check_finite("g(x)", g)
+        margin = estimation_margin(ytilde, cfg.gamma)  # (B, N)
+        margin_dot = None
+        if cfg.margin_rate and ytilde_dot is not None:
+            margin_dot = estimation_margin_rate(ytilde, ytilde_dot.detach(), cfg.gamma)  # (B, N)
+        if zhat_ddot is None and cfg.zhat_ddot == "zero":
+            zhat_ddot = torch.zeros_like(zhat_dot)
+        rows = barrier_rows(
+            self.barrier,
+            x,
+            f,
+            g,
+            zhat,
+            zhat_dot,
+            margin,
+            margin_dot,
+            self.class_k,
+            f_fn=self.dynamics.f,
+            zhat_ddot=None if zhat_ddot is None else zhat_ddot.detach(),
+            validate=False,
+        )
+        return rows, self.clf(x, f, g), f, g
+
+    def step(
+        self,
+        x: torch.Tensor,
+        zhat: torch.Tensor,
+        zhat_dot: torch.Tensor,
+        ytilde: torch.Tensor,
+        ytilde_dot: torch.Tensor | None = None,
+        *,
+        zhat_ddot: torch.Tensor | None = None,
+        u_nom: torch.Tensor | None = None,
+    ) -> QPResult:
+        """Safe inputs for one control step.
+
+        Args:
+            x: local states ``(B, n)``.
+            zhat: the observers' estimates ``(B, N, n)``.
+            zhat_dot: the observers' ``zhat'`` ``(B, N, n)`` (innovation term included).
+            ytilde: output errors ``(B, N, p)`` (margin ``|ytilde| / sqrt(gamma)``).
+            ytilde_dot: their rate estimates ``(B, N, p)``; needed when ``config.margin_rate``.
+            zhat_ddot: ``zhat''`` ``(B, N, n)`` for relative-degree-2 barriers (default per
+                ``config.zhat_ddot``).
+            u_nom: nominal inputs ``(B, m)``; default ``nominal(x)``.
+
+        Returns:
+            the :class:`QPResult` (``u`` ``(B, m)`` on ``x``'s dtype and device), with ``V`` set.
+
+        Raises:
+            MeasurementError: an input holds NaN or Inf.
+            ShapeError: an input has the wrong shape or dtype.
+        """
+        rows, clf_terms, _, _ = self.rows(x, zhat, zhat_dot, ytilde, ytilde_dot, zhat_ddot=zhat_ddot)
+        x = x.detach()
+        if u_nom is None:
+            u_nom = self.nominal(x)
+        else:
+            check_shape("u_nom", check_tensor("u_nom", u_nom), (x.shape[0], self.dynamics.input_dim), "(B, m)")
+            check_finite("u_nom", u_nom)
+        u_nom = u_nom.detach().to(x.dtype)
+        result = self.qp.solve(
+            rows.Lg_h,
+            rows.drift,
+            clf_terms.Lg_V,
+            clf_terms.Lf_V + self.config.clf_rate * clf_terms.V,
+            u_nom,
+            fallback_u=self.fallback(x, u_nom),
+            h=rows.h,
+        )
+        result.V = clf_terms.V.detach()
+        self._record(result)
+        return result
+
+    def _record(self, result: QPResult) -> None:
+        c = self.counters
+        c.steps += 1
+        c.scenario_steps += len(result.status)
+        n_relaxed, n_failed = result.n_relaxed, result.n_fallback
+        c.cbf_relaxed_steps += n_relaxed
+        c.qp_failures += n_failed
+        self.fallback.remember(result.u, result.found)
+        if n_relaxed and QPStatus.CBF_RELAXED not in self._warned:
+            self._warned.add(QPStatus.CBF_RELAXED)
+            warnings.warn(
+                f"hard CBF rows infeasible in {n_relaxed} scenario(s) at step {c.steps}: solved with slack "
+                f"on the barrier rows (status 'cbf_relaxed'); counted in cbf_relaxed_steps, warned once",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+        if n_failed and QPStatus.FAILED_FALLBACK not in self._warned:
+            self._warned.add(QPStatus.FAILED_FALLBACK)
+            warnings.warn(
+                f"QP solver {self.qp.solver!r} failed in {n_failed} scenario(s) at step {c.steps}: applied "
+                f"the {self.fallback.kind!r} fallback (status 'failed_fallback'); counted in qp_failures, "
+                f"warned once",
+                RuntimeWarning,
+                stacklevel=3,
+            )
