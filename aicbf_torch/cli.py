@@ -1,0 +1,149 @@
+"""The ``aicbf`` command line: list, run, compare, train-observer."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from pathlib import Path
+
+from .exceptions import AicbfError
+from .scenarios import SCENARIOS, get_scenario, parse_value
+from .scenarios.config import MODES, ScenarioConfig
+
+
+def _default_out(scenario: str, mode: str | None = None) -> Path:
+    base = Path("runs") / scenario.replace("/", "_")
+    return base / mode if mode else base
+
+
+def _parse_sets(items: list[str]) -> dict[str, object]:
+    overrides = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise AicbfError(f"--set expects key=value (e.g. --set law.alpha=2.0), got {item!r}")
+        overrides[key.strip()] = parse_value(value.strip())
+    return overrides
+
+
+def _config(args: argparse.Namespace) -> ScenarioConfig:
+    overrides = _parse_sets(args.set or [])
+    for flag in ("T", "dt", "seed", "mode", "batch"):
+        value = getattr(args, flag, None)
+        if value is not None:
+            overrides[flag] = value
+    return get_scenario(args.scenario, **overrides)
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario name (see `aicbf list`)")
+    p.add_argument("--out", type=Path, help="output folder (default runs/<scenario>[/<mode>])")
+    p.add_argument("--T", type=float, help="duration [s]")
+    p.add_argument("--dt", type=float, help="control step [s]")
+    p.add_argument("--seed", type=int, help="seed of the random parts (features, random scenario, jitter)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a setting by dotted key, e.g. --set law.alpha=2 --set controller.r_min=0.4")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-tensorboard", action="store_true", help="skip the TensorBoard events")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    for name in SCENARIOS.names():
+        print(f"{name:28s} {SCENARIOS.get(name)().description}")
+    print(f"{'random-N[/full-output]':28s} N external UAVs with seeded random starts and goals")
+    return 0
+
+
+def _print_summary(summary: dict) -> None:
+    keys = ("scenario", "mode", "goal_error", "reached_goal", "min_true_distance", "collisions", "min_true_h",
+            "min_est_h", "margin_validity", "qp_failures", "cbf_relaxed_steps", "wall_time_s")
+    print(json.dumps({k: summary[k] for k in keys}, indent=2))
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .experiment import run_experiment
+
+    cfg = _config(args)
+    out = args.out or _default_out(args.scenario, cfg.mode)
+    bank = None
+    if args.observer_checkpoint is not None:
+        from .checkpoints import load_observer_for
+
+        bank = load_observer_for(args.observer_checkpoint, cfg)
+    result = run_experiment(cfg, out, bank=bank, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
+                            progress=not args.quiet)
+    _print_summary(result.summary)
+    print(f"wrote {out}/summary.json" + ("" if args.no_figures else ", figures") +
+          ("" if args.no_tensorboard else f", TensorBoard events in {out}/tb"))
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from .experiment import compare_modes
+
+    cfg = _config(args)
+    out = args.out or _default_out(args.scenario, "compare")
+    results = compare_modes(cfg, out, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
+                            progress=not args.quiet)
+    for mode, result in results.items():
+        s = result.summary
+        print(f"{mode:6s} collisions={s['collisions']} min_true_distance={s['min_true_distance']:.3f} "
+              f"goal_error={s['goal_error']:.3f}")
+    print(f"wrote {out}/comparison.json" + ("" if args.no_figures else f" and {out}/fig11_comparison.png"))
+    return 0
+
+
+def cmd_train_observer(args: argparse.Namespace) -> int:
+    from .checkpoints import train_observer
+
+    cfg = _config(args)
+    summary = train_observer(cfg, args.out, progress=not args.quiet)
+    print(f"saved the trained observers of {cfg.name} to {args.out} "
+          f"(final |z - zhat| per agent: {[round(e, 4) for e in summary['final_est_error']]})")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="aicbf", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("list", help="list the scenarios").set_defaults(func=cmd_list)
+
+    run = sub.add_parser("run", help="run a scenario: summary.json, figures, TensorBoard events")
+    _add_common(run)
+    run.add_argument("--mode", choices=MODES, help="barrier mode (Fig. 11): none, cbf, aicbf")
+    run.add_argument("--batch", type=int, help="run B copies of the scenario in one batched computation")
+    run.add_argument("--observer-checkpoint", type=Path, help="warm-start the observers from this checkpoint")
+    run.set_defaults(func=cmd_run)
+
+    compare = sub.add_parser("compare", help="run the three modes and draw the Fig. 11 comparison")
+    _add_common(compare)
+    compare.set_defaults(func=cmd_compare)
+
+    train = sub.add_parser("train-observer", help="run a scenario and save its trained observers")
+    train.add_argument("scenario", help="scenario name (see `aicbf list`)")
+    train.add_argument("--out", type=Path, required=True, help="checkpoint file (.safetensors)")
+    train.add_argument("--T", type=float)
+    train.add_argument("--dt", type=float)
+    train.add_argument("--seed", type=int)
+    train.add_argument("--set", action="append", metavar="KEY=VALUE")
+    train.add_argument("--quiet", action="store_true")
+    train.set_defaults(func=cmd_train_observer)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except AicbfError as exc:
+        print(f"aicbf: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    warnings.simplefilter("default")
+    sys.exit(main())

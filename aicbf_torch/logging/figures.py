@@ -1,0 +1,564 @@
+"""Matplotlib figures of a closed-loop run, named after the paper's figures.
+
+Every function builds a :class:`matplotlib.figure.Figure` attached to its own
+:class:`~matplotlib.backends.backend_agg.FigureCanvasAgg`; pyplot and the global
+backend are never touched, so the module is safe in threads, worker processes
+and sessions that already chose another backend.
+
+Figures of one run (scenario ``b`` of a :class:`~aicbf_torch.sim.record.SimulationRecord`),
+written by :func:`save_figures` as ``<name>.png``:
+
+=====================  ==============================================================
+``fig4_snapshots``     positions at t = 0, 3, 7, 10 s with the safety circle (Fig. 4)
+``fig5_trajectories``  full trajectories, start/end markers, destination (Fig. 5)
+``fig6a_estimates``    true (solid) vs estimated (dashed) external positions (Fig. 6a)
+``fig7_weights``       observer weight norms ``|W_i|`` (Fig. 7)
+``fig8_tracking``      local position vs destination (Fig. 8)
+``fig9_barriers``      controller barrier ``h_est`` and true barrier ``h_true`` (Fig. 9)
+``fig10_delta``        CLF relaxation ``delta`` (Fig. 10)
+``fig_distances``      true distance per agent against the safety radius
+=====================  ==============================================================
+
+The three-mode comparison of Fig. 11 is :func:`fig11_comparison`, written by
+:func:`save_comparison` as ``fig11_comparison.png``.
+
+External agents are named ``UAV-1 ... UAV-N`` (or ``meta["agent_names"]``); the
+collision test is on **true** states: distance below ``meta["safety_radius"]``
+(``meta["r_min"]`` when absent, ``h_true < 0`` when neither is known).
+"""
+
+from __future__ import annotations
+
+import math
+import textwrap
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle
+
+from ..exceptions import ConfigError, ShapeError
+from ..sim.record import SimulationRecord
+
+__all__ = [
+    "COMPARISON_NAME",
+    "DPI",
+    "FIGURE_NAMES",
+    "SNAPSHOT_TIMES",
+    "agent_names",
+    "collided_agents",
+    "fig4_snapshots",
+    "fig5_trajectories",
+    "fig6a_estimates",
+    "fig7_weights",
+    "fig8_tracking",
+    "fig9_barriers",
+    "fig10_delta",
+    "fig11_comparison",
+    "fig_distances",
+    "safety_radius",
+    "save_comparison",
+    "save_figure",
+    "save_figures",
+]
+
+DPI = 110
+SNAPSHOT_TIMES: tuple[float, ...] = (0.0, 3.0, 7.0, 10.0)
+COMPARISON_NAME = "fig11_comparison"
+LOCAL_COLOR = "tab:red"
+AGENT_COLORS = (
+    "tab:blue",
+    "tab:green",
+    "tab:orange",
+    "tab:purple",
+    "tab:brown",
+    "tab:pink",
+    "tab:gray",
+    "tab:olive",
+    "tab:cyan",
+)
+MODE_LABELS = {"none": "No CBF", "cbf": "CBF", "aicbf": "AI-CBF"}
+
+
+def _np(value: torch.Tensor) -> np.ndarray:
+    return value.detach().to("cpu", torch.float64).numpy()
+
+
+def _agent_color(i: int) -> str:
+    return AGENT_COLORS[i % len(AGENT_COLORS)]
+
+
+def _check_record(record: SimulationRecord, scenario: int) -> None:
+    """Raise :class:`ShapeError` when ``record`` cannot be drawn for ``scenario``."""
+    if not isinstance(record, SimulationRecord):
+        raise ShapeError(f"expected a SimulationRecord, got {type(record).__name__}")
+    if record.t.ndim != 1 or record.t.shape[0] == 0:
+        raise ShapeError(f"record.t must have shape (K,) with K >= 1, got {tuple(record.t.shape)}")
+    K = record.t.shape[0]
+    if record.x.ndim != 3 or record.x.shape[0] != K:
+        raise ShapeError(f"record.x must have shape (K={K}, B, n), got {tuple(record.x.shape)}")
+    B = record.x.shape[1]
+    if record.z.ndim != 4 or record.z.shape[:2] != (K, B):
+        raise ShapeError(f"record.z must have shape (K={K}, B={B}, N, n), got {tuple(record.z.shape)}")
+    N = record.z.shape[2]
+    if record.zhat.shape != record.z.shape:
+        raise ShapeError(
+            f"record.zhat must have the shape of record.z {tuple(record.z.shape)}, got {tuple(record.zhat.shape)}"
+        )
+    for name in ("weight_norm", "h_true", "h_est", "margin", "distance"):
+        shape = tuple(getattr(record, name).shape)
+        if shape != (K, B, N):
+            raise ShapeError(f"record.{name} must have shape (K={K}, B={B}, N={N}), got {shape}")
+    for name in ("delta", "qp_status"):
+        shape = tuple(getattr(record, name).shape)
+        if shape != (K, B):
+            raise ShapeError(f"record.{name} must have shape (K={K}, B={B}), got {shape}")
+    if record.u.ndim != 3 or record.u.shape[:2] != (K, B):
+        raise ShapeError(f"record.u must have shape (K={K}, B={B}, m), got {tuple(record.u.shape)}")
+    if record.x_goal.shape != (B, record.x.shape[2]):
+        raise ShapeError(
+            f"record.x_goal must have shape (B={B}, n={record.x.shape[2]}), got {tuple(record.x_goal.shape)}"
+        )
+    if len(record.position_indices) < 2:
+        raise ShapeError(f"position_indices must name two state entries, got {record.position_indices}")
+    if isinstance(scenario, bool) or not isinstance(scenario, int) or not 0 <= scenario < B:
+        raise ShapeError(f"scenario index {scenario!r} is out of range for a record of B={B} scenarios (0..{B - 1})")
+
+
+def agent_names(record: SimulationRecord) -> list[str]:
+    """Display names of the ``N`` external agents: ``meta["agent_names"]`` or ``UAV-1 ... UAV-N``."""
+    n = record.z.shape[2]
+    names = record.meta.get("agent_names") if record.meta else None
+    if isinstance(names, Sequence) and not isinstance(names, str) and len(names) == n:
+        return [str(name) for name in names]
+    return [f"UAV-{i + 1}" for i in range(n)]
+
+
+def safety_radius(record: SimulationRecord) -> float | None:
+    """``meta["safety_radius"]`` (else ``meta["r_min"]``) as a float, ``None`` when unknown."""
+    meta = record.meta or {}
+    for key in ("safety_radius", "r_min"):
+        value = meta.get(key)
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+            return float(value)
+    return None
+
+
+def _collision_mask(record: SimulationRecord, scenario: int) -> np.ndarray:
+    """``(K, N)`` boolean: true-state collision of each agent at each sample."""
+    radius = safety_radius(record)
+    if radius is not None:
+        return _np(record.distance[:, scenario]) < radius
+    return _np(record.h_true[:, scenario]) < 0.0
+
+
+def collided_agents(record: SimulationRecord, scenario: int = 0) -> list[int]:
+    """0-based indices of the external agents that collide with the local UAV in ``scenario``.
+
+    A collision is a sample where the **true** distance is below the safety radius
+    (:func:`safety_radius`); without a known radius, a sample with ``h_true < 0``.
+    """
+    _check_record(record, scenario)
+    mask = _collision_mask(record, scenario)
+    return [int(i) for i in np.flatnonzero(mask.any(axis=0))]
+
+
+def _new_figure(figsize: tuple[float, float]) -> Figure:
+    fig = Figure(figsize=figsize, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _add_caption(fig: Figure, caption: str | None) -> None:
+    """Draw ``caption`` in a reserved band below the axes."""
+    if not caption:
+        return
+    width_in, height_in = fig.get_size_inches()
+    chars = max(40, int(width_in * 15))
+    lines = []
+    for paragraph in str(caption).splitlines() or [""]:
+        lines.extend(textwrap.wrap(paragraph, chars) or [""])
+    band_in = 0.08 + 0.16 * len(lines)
+    band = min(0.45, band_in / height_in)
+    engine = fig.get_layout_engine()
+    if engine is not None and hasattr(engine, "set"):
+        engine.set(rect=(0.0, band, 1.0, 1.0 - band))
+    else:
+        fig.subplots_adjust(bottom=band + 0.08)
+    fig.text(0.5, band / 2, "\n".join(lines), ha="center", va="center", fontsize=8, style="italic")
+
+
+def _positions(record: SimulationRecord, scenario: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Local ``(K, 2)``, external ``(K, N, 2)`` and destination ``(2,)`` positions."""
+    ix = list(record.position_indices[:2])
+    local = _np(record.x[:, scenario, ix])
+    external = _np(record.z[:, scenario][..., ix])
+    goal = _np(record.x_goal[scenario, ix])
+    return local, external, goal
+
+
+def _suptitle(fig: Figure, title: str, record: SimulationRecord) -> None:
+    meta = record.meta or {}
+    parts = [str(meta[k]) for k in ("scenario", "mode") if meta.get(k) is not None]
+    fig.suptitle(f"{title} ({', '.join(parts)})" if parts else title)
+
+
+def _mark_destination(ax: Axes, goal: np.ndarray, label: str | None = "destination") -> None:
+    ax.plot(goal[0], goal[1], "o", markersize=10, markerfacecolor="none", markeredgecolor="black",
+            markeredgewidth=2, label=label, zorder=5)
+
+
+def fig4_snapshots(
+    record: SimulationRecord,
+    scenario: int = 0,
+    times: Sequence[float] = SNAPSHOT_TIMES,
+    caption: str | None = None,
+) -> Figure:
+    """Fig. 4: positions of all UAVs at the snapshot ``times`` [s] (nearest samples).
+
+    Times beyond the run are dropped; the traces up to each snapshot are drawn faintly,
+    the local UAV (red) carries its safety-radius circle, the destination is a black circle.
+    """
+    _check_record(record, scenario)
+    t = _np(record.t)
+    step = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    kept = [float(s) for s in times if t[0] - step / 2 - 1e-12 <= s <= t[-1] + step / 2 + 1e-12]
+    if not kept:
+        warnings.warn(f"no snapshot time of {tuple(times)} lies in the run [{t[0]:g}, {t[-1]:g}] s; "
+                      "drawing the first sample", stacklevel=2)
+        kept = [float(t[0])]
+    local, external, goal = _positions(record, scenario)
+    names = agent_names(record)
+    radius = safety_radius(record)
+    n = len(kept)
+    rows, cols = (1, n) if n <= 2 else (2, 2) if n <= 4 else (math.ceil(n / 3), 3)
+    fig = _new_figure((4.2 * cols, 3.8 * rows + 0.4))
+    axes = fig.subplots(rows, cols, squeeze=False, sharex=True, sharey=True).ravel()
+    all_xy = np.concatenate([local, external.reshape(-1, 2), goal[None]], axis=0)
+    finite = all_xy[np.isfinite(all_xy).all(axis=1)]
+    lo, hi = (finite.min(axis=0), finite.max(axis=0)) if finite.size else (np.zeros(2), np.ones(2))
+    pad = max(0.5, 0.08 * float(np.max(hi - lo)), radius or 0.0)
+    for ax, s in zip(axes, kept, strict=False):
+        k = int(np.argmin(np.abs(t - s)))
+        ax.plot(local[: k + 1, 0], local[: k + 1, 1], color=LOCAL_COLOR, alpha=0.3, lw=1)
+        ax.plot(local[k, 0], local[k, 1], "o", color=LOCAL_COLOR, markersize=7, label="local UAV")
+        if radius is not None:
+            ax.add_patch(Circle((local[k, 0], local[k, 1]), radius, fill=False, ls="--", color=LOCAL_COLOR,
+                                lw=1, label=f"safety radius {radius:g} m"))
+        for i, name in enumerate(names):
+            c = _agent_color(i)
+            ax.plot(external[: k + 1, i, 0], external[: k + 1, i, 1], color=c, alpha=0.3, lw=1)
+            ax.plot(external[k, i, 0], external[k, i, 1], "s", color=c, markersize=6, label=name)
+        _mark_destination(ax, goal)
+        ax.set_title(f"t = {t[k]:.2f} s")
+        ax.set_xlim(lo[0] - pad, hi[0] + pad)
+        ax.set_ylim(lo[1] - pad, hi[1] + pad)
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.grid(alpha=0.3)
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    axes[0].legend(fontsize=7, loc="best")
+    _suptitle(fig, "Snapshots of the local and external UAVs", record)
+    _add_caption(fig, caption)
+    return fig
+
+
+def fig5_trajectories(record: SimulationRecord, scenario: int = 0, caption: str | None = None) -> Figure:
+    """Fig. 5: full planar trajectories (start ``^``, end ``o``), local UAV red, destination black."""
+    _check_record(record, scenario)
+    local, external, goal = _positions(record, scenario)
+    fig = _new_figure((6.4, 5.6))
+    ax = fig.add_subplot()
+    ax.plot(local[:, 0], local[:, 1], color=LOCAL_COLOR, lw=2, label="local UAV")
+    ax.plot(local[0, 0], local[0, 1], "^", color=LOCAL_COLOR, markersize=8)
+    ax.plot(local[-1, 0], local[-1, 1], "o", color=LOCAL_COLOR, markersize=7)
+    for i, name in enumerate(agent_names(record)):
+        c = _agent_color(i)
+        ax.plot(external[:, i, 0], external[:, i, 1], color=c, lw=1.5, label=name)
+        ax.plot(external[0, i, 0], external[0, i, 1], "^", color=c, markersize=7)
+        ax.plot(external[-1, i, 0], external[-1, i, 1], "o", color=c, markersize=6)
+    _mark_destination(ax, goal)
+    ax.plot([], [], "^", color="black", label="start")
+    ax.plot([], [], "o", color="black", label="end")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    _suptitle(fig, "Trajectories", record)
+    _add_caption(fig, caption)
+    return fig
+
+
+def fig6a_estimates(record: SimulationRecord, scenario: int = 0, caption: str | None = None) -> Figure:
+    """Fig. 6a: true (solid) and estimated (dashed) ``x(t)``, ``y(t)`` of each external agent."""
+    _check_record(record, scenario)
+    t = _np(record.t)
+    ix = list(record.position_indices[:2])
+    z = _np(record.z[:, scenario][..., ix])
+    zhat = _np(record.zhat[:, scenario][..., ix])
+    names = agent_names(record)
+    n = len(names)
+    fig = _new_figure((9.0, 1.9 * n + 1.0))
+    axes = fig.subplots(n, 2, squeeze=False, sharex=True)
+    for i, name in enumerate(names):
+        c = _agent_color(i)
+        for j, axis in enumerate("xy"):
+            ax = axes[i, j]
+            ax.plot(t, z[:, i, j], color=c, lw=1.5, label="true")
+            ax.plot(t, zhat[:, i, j], color=c, lw=1.5, ls="--", label="estimate")
+            ax.set_ylabel(f"{name} {axis} [m]")
+            ax.grid(alpha=0.3)
+        axes[i, 0].legend(fontsize=7, loc="best")
+    for j in range(2):
+        axes[-1, j].set_xlabel("t [s]")
+    axes[0, 0].set_title("x position")
+    axes[0, 1].set_title("y position")
+    _suptitle(fig, "True vs estimated external positions", record)
+    _add_caption(fig, caption)
+    return fig
+
+
+def _per_agent_plot(
+    record: SimulationRecord,
+    scenario: int,
+    values: torch.Tensor,
+    title: str,
+    ylabel: str,
+    caption: str | None,
+    extra: Callable[[Axes], None] | None = None,
+) -> Figure:
+    t = _np(record.t)
+    v = _np(values[:, scenario])
+    fig = _new_figure((7.0, 4.2))
+    ax = fig.add_subplot()
+    for i, name in enumerate(agent_names(record)):
+        ax.plot(t, v[:, i], color=_agent_color(i), lw=1.5, label=name)
+    if extra is not None:
+        extra(ax)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    _suptitle(fig, title, record)
+    _add_caption(fig, caption)
+    return fig
+
+
+def fig7_weights(record: SimulationRecord, scenario: int = 0, caption: str | None = None) -> Figure:
+    """Fig. 7: Frobenius norm ``|W_i|`` of each observer's adaptive weights over time."""
+    _check_record(record, scenario)
+    return _per_agent_plot(record, scenario, record.weight_norm, "Observer weight norms", "|W_i| [-]", caption)
+
+
+def fig8_tracking(record: SimulationRecord, scenario: int = 0, caption: str | None = None) -> Figure:
+    """Fig. 8: local position ``x(t)``, ``y(t)`` (solid) and the desired values (dashed)."""
+    _check_record(record, scenario)
+    t = _np(record.t)
+    local, _, goal = _positions(record, scenario)
+    fig = _new_figure((7.0, 5.2))
+    axes = fig.subplots(2, 1, sharex=True)
+    for j, axis in enumerate("xy"):
+        ax = axes[j]
+        ax.plot(t, local[:, j], color=LOCAL_COLOR, lw=1.8, label=f"{axis} (local UAV)")
+        ax.axhline(goal[j], color="black", ls="--", lw=1.2, label=f"{axis}_d (destination)")
+        ax.set_ylabel(f"{axis} [m]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+        ax.set_title(f"final error {local[-1, j] - goal[j]:+.3g} m", fontsize=9)
+    axes[-1].set_xlabel("t [s]")
+    _suptitle(fig, "Tracking of the destination", record)
+    _add_caption(fig, caption)
+    return fig
+
+
+def fig9_barriers(record: SimulationRecord, scenario: int = 0, caption: str | None = None) -> Figure:
+    """Fig. 9: controller barrier ``h_est`` (estimates, margin) and true barrier ``h_true``."""
+    _check_record(record, scenario)
+    t = _np(record.t)
+    h_est = _np(record.h_est[:, scenario])
+    h_true = _np(record.h_true[:, scenario])
+    fig = _new_figure((7.0, 5.6))
+    axes = fig.subplots(2, 1, sharex=True)
+    for ax, h, label in (
+        (axes[0], h_est, "controller barrier h_i (estimates and margin)"),
+        (axes[1], h_true, "true barrier h_i (true states)"),
+    ):
+        for i, name in enumerate(agent_names(record)):
+            ax.plot(t, h[:, i], color=_agent_color(i), lw=1.5, label=name)
+        ax.axhline(0.0, color="black", lw=1.0)
+        finite = h[np.isfinite(h)]
+        low = f"min {finite.min():.3g}" if finite.size else "no finite value"
+        ax.set_title(f"{label}: {low}", fontsize=9)
+        ax.set_ylabel("h_i [m] (state-norm units)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    axes[-1].set_xlabel("t [s]")
+    _suptitle(fig, "Barrier functions", record)
+    _add_caption(fig, caption)
+    return fig
+
+
+def fig10_delta(record: SimulationRecord, scenario: int = 0, caption: str | None = None) -> Figure:
+    """Fig. 10: CLF relaxation ``delta`` over time."""
+    _check_record(record, scenario)
+    t = _np(record.t)
+    delta = _np(record.delta[:, scenario])
+    fig = _new_figure((7.0, 3.8))
+    ax = fig.add_subplot()
+    ax.plot(t, delta, color="tab:blue", lw=1.5, label="delta")
+    ax.axhline(0.0, color="black", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("delta [-]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    _suptitle(fig, "CLF relaxation", record)
+    _add_caption(fig, caption)
+    return fig
+
+
+def fig_distances(record: SimulationRecord, scenario: int = 0, caption: str | None = None) -> Figure:
+    """True local-external distance per agent against the safety radius (the collision check)."""
+    _check_record(record, scenario)
+    radius = safety_radius(record)
+    d = _np(record.distance[:, scenario])
+    hit = [agent_names(record)[i] for i in collided_agents(record, scenario)]
+
+    def extra(ax: Axes) -> None:
+        if radius is not None:
+            ax.axhline(radius, color="black", ls="--", lw=1.2, label=f"safety radius {radius:g} m")
+        ax.set_ylim(bottom=0.0)
+        finite = d[np.isfinite(d)]
+        verdict = f"collides with {', '.join(hit)}" if hit else "no collision"
+        low = f"min {finite.min():.3g} m" if finite.size else "no finite distance"
+        ax.set_title(f"{low}: {verdict}", fontsize=9)
+
+    return _per_agent_plot(record, scenario, record.distance, "True distances to the external UAVs",
+                           "distance [m]", caption, extra)
+
+
+FIGURES: dict[str, Callable[..., Figure]] = {
+    "fig4_snapshots": fig4_snapshots,
+    "fig5_trajectories": fig5_trajectories,
+    "fig6a_estimates": fig6a_estimates,
+    "fig7_weights": fig7_weights,
+    "fig8_tracking": fig8_tracking,
+    "fig9_barriers": fig9_barriers,
+    "fig10_delta": fig10_delta,
+    "fig_distances": fig_distances,
+}
+FIGURE_NAMES: tuple[str, ...] = tuple(FIGURES)
+
+
+def _mode_label(mode: str) -> str:
+    return MODE_LABELS.get(mode, mode)
+
+
+def fig11_comparison(
+    records: Mapping[str, SimulationRecord],
+    scenario: int = 0,
+    caption: str | None = None,
+) -> Figure:
+    """Fig. 11: one column per mode (``records`` key, e.g. ``none``, ``cbf``, ``aicbf``).
+
+    Rows: ``x(t)`` and ``y(t)`` of the local UAV (red) and the external UAVs, the
+    destination dashed; ``x`` markers and a shaded band where the **true** distance is
+    below the safety radius. Column titles state the outcome from the record
+    (``collides with UAV-1`` or ``no collision``).
+    """
+    if not isinstance(records, Mapping) or not records:
+        raise ConfigError("fig11_comparison needs a non-empty dict mode -> SimulationRecord")
+    for record in records.values():
+        _check_record(record, scenario)
+    cols = len(records)
+    fig = _new_figure((4.4 * cols, 6.0))
+    axes = fig.subplots(2, cols, squeeze=False, sharex="col", sharey="row")
+    for c, (mode, record) in enumerate(records.items()):
+        t = _np(record.t)
+        local, external, goal = _positions(record, scenario)
+        names = agent_names(record)
+        mask = _collision_mask(record, scenario)
+        hit = [names[i] for i in np.flatnonzero(mask.any(axis=0))]
+        any_hit = mask.any(axis=1)
+        for j, axis in enumerate("xy"):
+            ax = axes[j, c]
+            ax.plot(t, local[:, j], color=LOCAL_COLOR, lw=1.8, label="local UAV")
+            for i, name in enumerate(names):
+                ax.plot(t, external[:, i, j], color=_agent_color(i), lw=1.2, label=name)
+                if mask[:, i].any():
+                    ax.plot(t[mask[:, i]], external[mask[:, i], i, j], "x", color="black", markersize=5)
+            if any_hit.any():
+                ax.plot(t[any_hit], local[any_hit, j], "x", color="black", markersize=5)
+                edges = np.flatnonzero(np.diff(np.concatenate([[0], any_hit.astype(np.int8), [0]])))
+                for start, stop in zip(edges[::2], edges[1::2], strict=True):
+                    ax.axvspan(t[start], t[min(stop, len(t) - 1)], color="tab:red", alpha=0.12, lw=0)
+            ax.axhline(goal[j], color="black", ls="--", lw=1.0, label=f"{axis}_d (destination)")
+            ax.set_ylabel(f"{axis} [m]")
+            ax.grid(alpha=0.3)
+        axes[-1, c].set_xlabel("t [s]")
+        verdict = f"collides with {', '.join(hit)}" if hit else "no collision"
+        axes[0, c].set_title(f"{_mode_label(str(mode))}: {verdict}", fontsize=10)
+    axes[0, 0].plot([], [], "x", color="black", label="collision (true distance)")
+    axes[0, 0].legend(fontsize=7, loc="best")
+    first = next(iter(records.values()))
+    scenario_name = (first.meta or {}).get("scenario")
+    fig.suptitle(f"Comparison of the modes ({scenario_name})" if scenario_name else "Comparison of the modes")
+    _add_caption(fig, caption)
+    return fig
+
+
+def save_figure(fig: Figure, path: str | Path, dpi: int = DPI) -> Path:
+    """Write ``fig`` as a PNG at ``path`` (parent folders created) and return the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi, format="png")
+    return path
+
+
+def save_figures(
+    record: SimulationRecord,
+    out_dir: str | Path,
+    scenario: int = 0,
+    captions: dict[str, str] | None = None,
+) -> dict[str, Path]:
+    """Write every single-run figure of :data:`FIGURE_NAMES` as ``out_dir/<name>.png``.
+
+    Args:
+        record: the run; ``scenario`` selects which of its ``B`` scenarios is drawn.
+        out_dir: output folder (created).
+        captions: optional caption per figure name (e.g. ``{"fig9_barriers": "..."}``);
+            a ``fig11_comparison`` entry is accepted and left to :func:`save_comparison`.
+
+    Returns:
+        ``{name: path}`` in the order of :data:`FIGURE_NAMES`.
+    """
+    _check_record(record, scenario)
+    captions = dict(captions or {})
+    unknown = sorted(set(captions) - set(FIGURE_NAMES) - {COMPARISON_NAME})
+    if unknown:
+        warnings.warn(f"captions for unknown figures {unknown} are ignored; known: {list(FIGURE_NAMES)}",
+                      stacklevel=2)
+    out_dir = Path(out_dir)
+    paths: dict[str, Path] = {}
+    for name, build in FIGURES.items():
+        fig = build(record, scenario, caption=captions.get(name))
+        paths[name] = save_figure(fig, out_dir / f"{name}.png")
+    return paths
+
+
+def save_comparison(
+    records: Mapping[str, SimulationRecord],
+    out_dir: str | Path,
+    scenario: int = 0,
+    caption: str | None = None,
+) -> Path:
+    """Write :func:`fig11_comparison` as ``out_dir/fig11_comparison.png`` and return the path."""
+    fig = fig11_comparison(records, scenario, caption=caption)
+    return save_figure(fig, Path(out_dir) / f"{COMPARISON_NAME}.png")

@@ -1,0 +1,176 @@
+"""A scenario: the local agent, the external agents, the observers, the law and the controller."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..control.config import ControllerConfig
+from ..exceptions import ConfigError
+from ..observers.config import LawConfig, ObserverConfig
+
+MODES = ("none", "cbf", "aicbf")
+
+
+@dataclass
+class ExternalConfig:
+    """The external agents' true dynamics (:class:`~aicbf_torch.dynamics.ExternalUAVs`) and starts.
+
+    ``z0`` ``(N, 4)``, ``goals`` ``(N, 2)``; the gains are scalars or one value per agent.
+    ``estimate_offset`` ``(N, 4)`` or ``(4,)`` is added to ``z0`` to give the observers' initial
+    estimates (a poor initial estimate is part of the Fig. 11 scenario).
+    """
+
+    z0: list[list[float]] = field(default_factory=list)
+    goals: list[list[float]] = field(default_factory=list)
+    kp: float | list[float] = 0.6
+    kv: float | list[float] = 1.0
+    drag: float | list[float] = 0.2
+    swirl: float | list[float] = 0.0
+    maneuver_amp: float | list[float] = 0.0
+    maneuver_freq: float | list[float] = 1.0
+    maneuver_phase: float | list[float] = 0.0
+    estimate_offset: list[float] | list[list[float]] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
+    names: list[str] | None = None
+
+
+@dataclass
+class ScenarioConfig:
+    """Everything a closed-loop run needs; :func:`aicbf_torch.sim.simulate` runs it.
+
+    ``mode`` selects the barrier of the paper's Fig. 11 (``none``: nominal control only,
+    ``cbf``: barrier on the estimates without margin, ``aicbf``: with the estimation margin) and
+    overrides ``controller.barrier`` when that is one of the three; another barrier (e.g.
+    ``position_hocbf`` or a user barrier) is used as is in ``aicbf`` mode, with its margin set to
+    zero in ``cbf`` mode (:attr:`drops_margin`) and not at all in ``none`` mode.
+    ``safety_radius`` is the true position distance below which the simulator counts a collision.
+    ``batch`` runs that many copies; with ``batch_jitter > 0`` each copy's external starts are
+    shifted by seeded uniform noise of that size (copy 0 unshifted).
+    """
+
+    name: str = "custom"
+    description: str = ""
+    T: float = 10.0
+    dt: float = 0.01
+    integrator: str = "rk4"
+    record_every: int = 1
+    weight_snapshot_every: int = 50
+    seed: int = 0
+    batch: int = 1
+    batch_jitter: float = 0.0
+    dtype: str = "float64"
+    device: str = "cpu"
+    local_model: str = "planar_uav"
+    x0: list[float] = field(default_factory=lambda: [9.0, 3.0, 0.0, 0.0])
+    x_goal: list[float] = field(default_factory=lambda: [12.2, 9.0, 0.0, 0.0])
+    nominal_kp: float = 1.5
+    nominal_kv: float = 2.5
+    goal_tolerance: float = 0.2
+    safety_radius: float = 0.5
+    mode: str = "aicbf"
+    external: ExternalConfig = field(default_factory=ExternalConfig)
+    observer: ObserverConfig = field(default_factory=ObserverConfig)
+    law: LawConfig = field(default_factory=LawConfig)
+    learning: bool = True
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"mode {self.mode!r} is unknown; valid modes: {', '.join(MODES)}")
+        for name in ("T", "dt", "safety_radius", "goal_tolerance"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.dt > self.T:
+            raise ConfigError(f"dt = {self.dt} exceeds T = {self.T}")
+        for name in ("record_every", "weight_snapshot_every", "batch"):
+            value = getattr(self, name)
+            if int(value) != value or value < 1:
+                raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+        if self.dtype not in ("float32", "float64"):
+            raise ConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        n = len(self.external.z0)
+        if n == 0 or len(self.external.goals) != n:
+            raise ConfigError(
+                f"external.z0 lists {n} agents and external.goals {len(self.external.goals)}; "
+                "give one start (4 values) and one goal (2 values) per external agent"
+            )
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.external.z0)
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.T / self.dt))
+
+    def controller_config(self) -> ControllerConfig:
+        """The controller settings with the barrier the mode selects."""
+        barrier = self.controller.barrier
+        if barrier in MODES or self.mode == "none":
+            barrier = self.mode
+        return dataclasses.replace(self.controller, barrier=barrier)
+
+    @property
+    def drops_margin(self) -> bool:
+        """``cbf`` mode with a barrier other than the paper's: the controller gets a zero margin."""
+        return self.mode == "cbf" and self.controller.barrier not in MODES
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self), default=_json_default))
+
+    def replace(self, **changes: Any) -> ScenarioConfig:
+        """A copy with top-level fields changed."""
+        return dataclasses.replace(copy.deepcopy(self), **changes)
+
+    def with_overrides(self, overrides: dict[str, Any]) -> ScenarioConfig:
+        """A copy with dotted keys set, e.g. ``{"law.alpha": 2.0, "controller.r_min": 0.4}``.
+
+        Unknown keys are refused with the key named; values are checked by the dataclasses.
+        """
+        cfg = copy.deepcopy(self)
+        for key, value in overrides.items():
+            target: Any = cfg
+            parts = key.split(".")
+            for part in parts[:-1]:
+                if not dataclasses.is_dataclass(target) or part not in _field_names(target):
+                    raise ConfigError(f"unknown setting {key!r}: {part!r} is not a section of {_where(target)}")
+                target = getattr(target, part)
+            leaf = parts[-1]
+            if not dataclasses.is_dataclass(target) or leaf not in _field_names(target):
+                valid = ", ".join(sorted(_field_names(target))) if dataclasses.is_dataclass(target) else ""
+                raise ConfigError(f"unknown setting {key!r}; valid keys here: {valid}")
+            setattr(target, leaf, value)
+        return _revalidate(cfg)
+
+
+def _field_names(obj: Any) -> set[str]:
+    return {f.name for f in dataclasses.fields(obj)}
+
+
+def _where(obj: Any) -> str:
+    return type(obj).__name__
+
+
+def _revalidate(cfg: ScenarioConfig) -> ScenarioConfig:
+    """Re-run the dataclasses' validation after in-place edits."""
+    controller = ControllerConfig(**dataclasses.asdict(cfg.controller))
+    return dataclasses.replace(cfg, controller=controller)
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, tuple):
+        return list(value)
+    if isinstance(value, float):
+        return value
+    raise TypeError(f"not JSON-serialisable: {value!r}")
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set key=value`` value: JSON when it parses (numbers, lists, true/false), else the string."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text

@@ -1,0 +1,142 @@
+"""The shipped scenarios, a registry name -> factory of :class:`ScenarioConfig`.
+
+Every scenario exists for both output cases: ``NAME`` measures positions only
+(``C = [I 0]``, the paper's setting) and ``NAME/full-output`` the full state (``C = I``, the case
+where law (19) is exact).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from ..exceptions import ConfigError
+from ..observers.config import FULL_STATE_C, POSITIONS_C, LawConfig, ObserverConfig
+from ..registry import Registry
+from .config import ExternalConfig, ScenarioConfig
+
+SCENARIOS: Registry[Callable[[], ScenarioConfig]] = Registry("scenario")
+
+# The paper's Sect. 5 starts; the goals and gains are the project's [choice] (method.md §5).
+PAPER_Z0 = [[10.2, 4.0, 0.0, 0.0], [8.5, 6.0, 0.0, 0.0], [14.0, 7.0, 0.0, 0.0], [9.5, 8.5, 0.0, 0.0]]
+PAPER_GOALS = [[11.2, 9.5], [13.5, 4.0], [9.0, 5.0], [12.5, 6.0]]
+PAPER_SWIRL = [0.15, -0.1, 0.1, -0.15]
+# The observers' input normalisation for the paper's arena (x in [8, 14], y in [3, 10]).
+ARENA_OFFSET = [11.0, 6.5, 0.0, 0.0]
+ARENA_SCALE = [3.0, 3.5, 1.5, 1.5]
+
+
+def _observer(full_output: bool) -> ObserverConfig:
+    return ObserverConfig(
+        C=[row[:] for row in (FULL_STATE_C if full_output else POSITIONS_C)],
+        input_offset=ARENA_OFFSET[:],
+        input_scale=ARENA_SCALE[:],
+    )
+
+
+def paper(full_output: bool = False) -> ScenarioConfig:
+    """The paper's Sect. 5: the local UAV from (9, 3) to (12.2, 9) among 4 external UAVs."""
+    return ScenarioConfig(
+        name="paper" + ("/full-output" if full_output else ""),
+        description="Figs. 4-10: local UAV to its destination among 4 external UAVs of unknown dynamics",
+        external=ExternalConfig(
+            z0=[row[:] for row in PAPER_Z0],
+            goals=[row[:] for row in PAPER_GOALS],
+            swirl=PAPER_SWIRL[:],
+            estimate_offset=[0.3, -0.3, 0.0, 0.0],
+        ),
+        observer=_observer(full_output),
+        law=LawConfig(),
+    )
+
+
+def paper_static(full_output: bool = False) -> ScenarioConfig:
+    """Fig. 6b: the same agents standing still (goal = start, no swirl)."""
+    cfg = paper(full_output)
+    cfg.name = "paper-static" + ("/full-output" if full_output else "")
+    cfg.description = "Fig. 6b: static external UAVs; the path should barely deviate"
+    cfg.external.goals = [row[:2] for row in PAPER_Z0]
+    cfg.external.swirl = 0.0
+    return cfg
+
+
+def paper_same_goal(full_output: bool = False) -> ScenarioConfig:
+    """Fig. 6c: UAV-1 and UAV-2 only, UAV-2 flies to (almost) the local destination."""
+    cfg = paper(full_output)
+    cfg.name = "paper-same-goal" + ("/full-output" if full_output else "")
+    cfg.description = "Fig. 6c: UAV-2's destination next to the local one; safety should win over the goal"
+    cfg.external.z0 = [row[:] for row in PAPER_Z0[:2]]
+    cfg.external.goals = [PAPER_GOALS[0][:], [12.3, 9.1]]
+    cfg.external.swirl = PAPER_SWIRL[:2]
+    return cfg
+
+
+def fig11(full_output: bool = False) -> ScenarioConfig:
+    """Fig. 11: two external UAVs; UAV-1 crosses the local path early, the estimates start poor."""
+    cfg = paper(full_output)
+    cfg.name = "fig11" + ("/full-output" if full_output else "")
+    cfg.description = (
+        "Fig. 11: UAV-1 crosses the local UAV's path early while the observers still learn from a poor "
+        "initial estimate; UAV-2 crosses later"
+    )
+    cfg.external = ExternalConfig(
+        z0=[[11.5, 3.2, 0.0, 0.0], [13.5, 7.8, 0.0, 0.0]],
+        goals=[[8.5, 6.0], [9.5, 7.0]],
+        swirl=[0.1, -0.1],
+        estimate_offset=[[1.2, -1.0, 0.0, 0.0], [0.6, -0.6, 0.0, 0.0]],
+    )
+    return cfg
+
+
+def random_scenario(n_agents: int = 4, seed: int = 0, full_output: bool = False) -> ScenarioConfig:
+    """``n_agents`` external UAVs with seeded random starts and goals around the local path."""
+    if int(n_agents) != n_agents or n_agents < 1:
+        raise ConfigError(f"n_agents must be a positive integer, got {n_agents!r}")
+    rng = np.random.default_rng(seed)
+    cfg = paper(full_output)
+    cfg.name = f"random-{n_agents}" + ("/full-output" if full_output else "")
+    cfg.description = f"{n_agents} external UAVs with random starts and goals (seed {seed})"
+    cfg.seed = seed
+    starts, goals = [], []
+    local_start = np.array(cfg.x0[:2])
+    while len(starts) < n_agents:
+        s = rng.uniform([8.0, 3.0], [14.0, 10.0])
+        if np.linalg.norm(s - local_start) > 1.2 and all(np.linalg.norm(s - np.array(o[:2])) > 0.6 for o in starts):
+            starts.append([float(s[0]), float(s[1]), 0.0, 0.0])
+            g = rng.uniform([8.0, 3.0], [14.0, 10.0])
+            goals.append([float(g[0]), float(g[1])])
+    cfg.external = ExternalConfig(
+        z0=starts,
+        goals=goals,
+        swirl=rng.uniform(-0.15, 0.15, size=n_agents).round(4).tolist(),
+        estimate_offset=[0.3, -0.3, 0.0, 0.0],
+    )
+    return cfg
+
+
+for _name, _factory in (
+    ("paper", paper),
+    ("paper-static", paper_static),
+    ("paper-same-goal", paper_same_goal),
+    ("fig11", fig11),
+):
+    SCENARIOS.add(_name, lambda f=_factory: f(False))
+    SCENARIOS.add(_name + "/full-output", lambda f=_factory: f(True))
+SCENARIOS.add("random", lambda: random_scenario())
+SCENARIOS.add("random/full-output", lambda: random_scenario(full_output=True))
+
+
+def get_scenario(name: str, **overrides: object) -> ScenarioConfig:
+    """A fresh config of scenario ``name``; ``overrides`` are dotted keys, e.g. ``{"law.alpha": 2.0}``.
+
+    ``random-N`` gives the random scenario with ``N`` agents.
+    """
+    base, _, suffix = name.partition("/")
+    if base.startswith("random-") and base[7:].isdigit():
+        if suffix not in ("", "full-output"):
+            raise ConfigError(f"unknown output case {suffix!r}; use 'full-output' or nothing")
+        cfg = random_scenario(int(base[7:]), full_output=suffix == "full-output")
+    else:
+        cfg = SCENARIOS.get(name)()
+    return cfg.with_overrides(dict(overrides)) if overrides else cfg

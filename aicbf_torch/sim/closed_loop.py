@@ -1,0 +1,317 @@
+"""The closed-loop simulator: observers + learning law + AI-CBF QP + plant, sampled-data.
+
+Each control step of length ``dt``:
+
+1. measures ``y = C z`` of every external agent (checked: shape, NaN, Inf);
+2. estimates ``y'`` and runs the observers' law (Algorithm 1's inner loop included);
+3. builds the barrier rows from the estimates and the margin ``|ytilde| / sqrt(gamma)`` and solves
+   the CLF-CBF QP (eq. 38), one per scenario;
+4. holds ``u`` and the weights, and integrates local agent, external agents and observers
+   jointly with RK4 (the observers see the continuous output ``C z(t)`` inside the step).
+
+Safety is judged on the true states: the record holds the true position distances and the
+barrier evaluated on the true states with no margin (``h_true``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ..barriers.base import Barrier, as_barrier
+from ..barriers.library import make_barrier
+from ..barriers.margin import estimation_margin
+from ..control.controller import SafetyController
+from ..control.nominal import PDNominal
+from ..control.qp import QPStatus
+from ..dynamics.external import ExternalUAVs
+from ..dynamics.local import LOCAL_MODELS
+from ..exceptions import ShapeError
+from ..laws.base import ObserverLaw
+from ..laws.derivatives import OutputDerivative
+from ..observers.bank import ObserverBank
+from ..scenarios.config import MODES, ScenarioConfig
+from .integrators import INTEGRATORS
+from .metrics import RunningMetrics
+from .observer_run import observer_step
+from .record import SimulationRecord
+
+
+@dataclass
+class Simulation:
+    """The objects a scenario builds; :func:`build_simulation` makes one, :meth:`run` runs it."""
+
+    config: ScenarioConfig
+    local: nn.Module
+    external: ExternalUAVs
+    bank: ObserverBank
+    law: ObserverLaw | None
+    derivative: OutputDerivative
+    controller: SafetyController
+    safety_barrier: Barrier
+    x0: torch.Tensor  # (B, n)
+    z0: torch.Tensor  # (B, N, n)
+    x_goal: torch.Tensor  # (B, n)
+    drop_margin: bool = False
+
+    def run(self, progress: bool = False) -> SimulationResult:
+        return run_simulation(self, progress=progress)
+
+
+@dataclass
+class SimulationResult:
+    """A finished run: its record, per-scenario summaries and the trained observer bank."""
+
+    config: ScenarioConfig
+    record: SimulationRecord
+    summaries: list[dict]
+    bank: ObserverBank
+    law: ObserverLaw | None
+    wall_time_s: float
+
+    @property
+    def summary(self) -> dict:
+        """The summary of scenario 0 (the only one unless ``batch > 1``)."""
+        return self.summaries[0]
+
+
+def _dtype(name: str) -> torch.dtype:
+    return {"float32": torch.float32, "float64": torch.float64}[name]
+
+
+def build_simulation(
+    config: ScenarioConfig,
+    *,
+    network: nn.Module | None = None,
+    barrier: Barrier | Callable[..., torch.Tensor] | None = None,
+    bank: ObserverBank | None = None,
+) -> Simulation:
+    """Build every part of ``config``'s run.
+
+    Args:
+        network: a user approximator ``(..., n) -> (..., n)`` replacing ``config.observer.network``.
+        barrier: a user barrier (one-pair torch function or :class:`Barrier`) replacing the
+            configured one in ``aicbf`` and ``cbf`` modes; ``h_true`` then uses it too, margin 0.
+        bank: a ready observer bank (e.g. loaded from a checkpoint) whose weights warm-start the
+            run; its estimates are reset to the scenario's initial estimates.
+    """
+    dtype, device = _dtype(config.dtype), torch.device(config.device)
+    B, N = config.batch, config.n_agents
+    ext_cfg = config.external
+    tensor = dict(dtype=dtype, device=device)
+    z0 = torch.as_tensor(ext_cfg.z0, **tensor).expand(B, N, 4).clone()
+    if config.batch_jitter > 0 and B > 1:
+        gen = torch.Generator().manual_seed(config.seed)
+        noise = (torch.rand(B, N, 2, generator=gen, dtype=torch.float64) * 2 - 1) * config.batch_jitter
+        noise[0] = 0.0
+        z0[..., :2] += noise.to(**tensor)
+    external = ExternalUAVs(
+        goals=ext_cfg.goals,
+        kp=ext_cfg.kp,
+        kv=ext_cfg.kv,
+        drag=ext_cfg.drag,
+        swirl=ext_cfg.swirl,
+        maneuver_amp=ext_cfg.maneuver_amp,
+        maneuver_freq=ext_cfg.maneuver_freq,
+        maneuver_phase=ext_cfg.maneuver_phase,
+    ).to(**tensor)
+    zhat0 = z0 + torch.as_tensor(ext_cfg.estimate_offset, **tensor)
+    observer_cfg = dataclasses.replace(config.observer, seed=config.seed)
+    if bank is None:
+        bank = observer_cfg.build(B, N, zhat0=zhat0, dtype=dtype, device=device, module=network)
+    else:
+        bank = bank.to(**tensor)
+        if (bank.batch, bank.n_agents) != (B, N):
+            raise ShapeError(
+                f"the given observer bank is for (B, N) = {(bank.batch, bank.n_agents)}, the scenario needs "
+                f"{(B, N)}; build the bank for this scenario's batch and agent count"
+            )
+        bank.reset(zhat0)
+    law, derivative = config.law.build(bank, config.dt)
+    local = LOCAL_MODELS.get(config.local_model)().to(**tensor)
+    x0 = torch.as_tensor(config.x0, **tensor).expand(B, -1).clone()
+    x_goal = torch.as_tensor(config.x_goal, **tensor).expand(B, -1).clone()
+    nominal = PDNominal(x_goal[0], kp=config.nominal_kp, kv=config.nominal_kv).to(**tensor)
+    controller_cfg = config.controller_config()
+    use_user_barrier = barrier is not None and config.mode != "none"
+    controller = SafetyController(local, nominal, controller_cfg, barrier=barrier if use_user_barrier else None)
+    if barrier is not None:
+        safety_barrier = as_barrier(barrier)
+    else:
+        family = controller_cfg.barrier if controller_cfg.barrier not in MODES else "aicbf"
+        safety_barrier = make_barrier(
+            family,
+            r_min=controller_cfg.r_min,
+            alpha1=controller.barrier.alpha1,
+            position_indices=controller_cfg.position_indices,
+            velocity_indices=controller_cfg.velocity_indices,
+        )
+    return Simulation(
+        config=config,
+        local=local,
+        external=external,
+        bank=bank,
+        law=law if config.learning else None,
+        derivative=derivative,
+        controller=controller,
+        safety_barrier=safety_barrier,
+        x0=x0,
+        z0=z0,
+        x_goal=x_goal,
+        drop_margin=config.drops_margin or (use_user_barrier and config.mode == "cbf"),
+    )
+
+
+def _joint_field(
+    local: nn.Module,
+    external: ExternalUAVs,
+    bank: ObserverBank,
+    u: torch.Tensor,
+    t: float,
+    state: tuple[torch.Tensor, ...],
+) -> tuple[torch.Tensor, ...]:
+    """``(x', z', zhat')`` with ``u`` held; the observers see the continuous output ``C z(t)``."""
+    x, z, zhat = state
+    return local(x, u), external(z, t), bank.rates(zhat, z @ bank.C.T)
+
+
+def barrier_values(barrier: Barrier, x: torch.Tensor, z: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:
+    """``h`` of every pair: ``x (B, n)``, ``z (B, N, n)``, ``margin (B, N)`` -> ``(B, N)``."""
+    return torch.func.vmap(torch.func.vmap(barrier.h, in_dims=(None, 0, 0)))(x, z, margin)
+
+
+@torch.no_grad()
+def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
+    """Run ``sim`` for ``config.T`` seconds; see the module docstring for one step."""
+    cfg = sim.config
+    step_fn = INTEGRATORS.get(cfg.integrator)
+    bank, controller, local, external = sim.bank, sim.controller, sim.local, sim.external
+    C = bank.C
+    pos = list(local.position_indices)
+    x, z = sim.x0.clone(), sim.z0.clone()
+    gamma = controller.config.gamma
+    steps = cfg.steps
+    controller.reset()
+    sim.derivative.reset()
+    metrics = RunningMetrics(cfg.batch, cfg.n_agents, like=x)
+    rec: dict[str, list[torch.Tensor]] = {k: [] for k in RECORDED}
+    weight_t: list[float] = []
+    weights: list[torch.Tensor] = []
+    iterator = range(steps + 1)
+    if progress:
+        from tqdm.auto import tqdm
+
+        iterator = tqdm(iterator, desc=cfg.name, unit="step", leave=False)
+    started = time.perf_counter()
+    t = 0.0
+    for k in iterator:
+        y = z @ C.T  # (B, N, p)
+        z_dot = external(z, t)
+        law_result, y_dot = observer_step(bank, sim.law, sim.derivative, y, z_dot @ C.T)
+        zhat = bank.zhat.clone()
+        zhat_dot = bank.rates(zhat, y)  # (B, N, n)
+        ytilde = y - zhat @ C.T  # (B, N, p)
+        ytilde_dot = (y_dot - zhat_dot @ C.T) if y_dot is not None else torch.zeros_like(ytilde)
+        if sim.drop_margin:
+            result = controller.step(x, zhat, zhat_dot, torch.zeros_like(ytilde), torch.zeros_like(ytilde))
+        else:
+            result = controller.step(x, zhat, zhat_dot, ytilde, ytilde_dot)
+        u = result.u
+        margin = estimation_margin(ytilde, gamma)  # (B, N)
+        h_true = barrier_values(sim.safety_barrier, x, z, torch.zeros_like(margin))
+        if controller.barrier.produces_rows and result.h is not None:
+            h_est = result.h
+        else:
+            h_est = barrier_values(sim.safety_barrier, x, zhat, margin)
+        distance = (x[:, None, pos] - z[..., pos]).norm(dim=-1)  # (B, N)
+        status = result.status_code.to(x.device)
+        metrics.update(z=z, zhat=zhat, margin=margin, h_true=h_true, h_est=h_est, distance=distance,
+                       status=status, pos=pos)
+        if k % cfg.record_every == 0 or k == steps:
+            sample = dict(
+                t=torch.tensor(t, dtype=x.dtype),
+                x=x,
+                z=z,
+                zhat=zhat,
+                weight_norm=bank.weight_norms(),
+                h_true=h_true,
+                h_est=h_est,
+                margin=margin,
+                distance=distance,
+                delta=result.delta.to(x.dtype),
+                u=u,
+                u_nom=result.u_nom,
+                qp_status=status,
+                objective=law_result.objective_before if law_result is not None else torch.zeros_like(margin),
+            )
+            for name in RECORDED:
+                rec[name].append(sample[name].detach().clone())
+        if k % cfg.weight_snapshot_every == 0 or k == steps:
+            weight_t.append(t)
+            flat = [p.detach().reshape(cfg.batch, cfg.n_agents, -1) for p in bank.approximator.parameters()]
+            weights.append(torch.cat(flat, dim=-1).clone())
+        if k == steps:
+            break
+        field = functools.partial(_joint_field, local, external, bank, u)
+        x, z, zhat_next = step_fn(field, t, (x, z, bank.zhat), cfg.dt)
+        bank.zhat.copy_(zhat_next)
+        t = (k + 1) * cfg.dt
+    wall = time.perf_counter() - started
+    record = SimulationRecord(
+        **{name: torch.stack(values) for name, values in rec.items()},
+        weight_t=torch.tensor(weight_t, dtype=x.dtype),
+        weights=torch.stack(weights),
+        x_goal=sim.x_goal.clone(),
+        position_indices=tuple(pos),
+        meta=dict(
+            scenario=cfg.name,
+            mode=cfg.mode,
+            safety_radius=cfg.safety_radius,
+            r_min=controller.config.r_min,
+            dt=cfg.dt,
+            T=cfg.T,
+            agent_names=cfg.external.names or [f"UAV-{i + 1}" for i in range(cfg.n_agents)],
+        ),
+    )
+    summaries = metrics.summaries(cfg, record, wall_time_s=wall)
+    return SimulationResult(cfg, record, summaries, bank, sim.law, wall)
+
+
+RECORDED = (
+    "t",
+    "x",
+    "z",
+    "zhat",
+    "weight_norm",
+    "h_true",
+    "h_est",
+    "margin",
+    "distance",
+    "delta",
+    "u",
+    "u_nom",
+    "qp_status",
+    "objective",
+)
+
+
+def simulate(
+    config: ScenarioConfig,
+    *,
+    network: nn.Module | None = None,
+    barrier: Barrier | Callable[..., torch.Tensor] | None = None,
+    bank: ObserverBank | None = None,
+    progress: bool = False,
+) -> SimulationResult:
+    """Build and run ``config`` (see :func:`build_simulation` for the optional parts)."""
+    return build_simulation(config, network=network, barrier=barrier, bank=bank).run(progress=progress)
+
+
+__all__ = ["QPStatus", "Simulation", "SimulationResult", "barrier_values", "build_simulation", "run_simulation",
+           "simulate"]

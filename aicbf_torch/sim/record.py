@@ -1,0 +1,78 @@
+"""What a closed-loop run records, sample by sample."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import torch
+
+
+@dataclass
+class SimulationRecord:
+    """Recorded samples of a closed-loop run (``K`` samples after decimation).
+
+    Shapes: ``B`` scenarios, ``N`` external agents, ``n`` state, ``m`` input.
+
+    Attributes:
+        t: ``(K,)`` sample times [s].
+        x: ``(K, B, n)`` true local state.
+        z: ``(K, B, N, n)`` true external states.
+        zhat: ``(K, B, N, n)`` estimates.
+        weight_norm: ``(K, B, N)`` Frobenius norm of each observer's adaptive weights.
+        h_true: ``(K, B, N)`` barrier on true states (margin 0): the safety the simulator judges.
+        h_est: ``(K, B, N)`` barrier the controller used (estimates and margin).
+        margin: ``(K, B, N)`` estimation margin ``|ytilde| / sqrt(gamma)``.
+        distance: ``(K, B, N)`` true position distance local-external.
+        delta: ``(K, B)`` CLF relaxation.
+        u: ``(K, B, m)`` applied input; ``u_nom``: ``(K, B, m)`` nominal input.
+        qp_status: ``(K, B)`` int codes of :class:`aicbf_torch.control.QPStatus` (0 = optimal).
+        objective: ``(K, B, N)`` the law's objective ``J`` before its update.
+        weight_t: ``(S,)`` times of the weight snapshots (coarser than ``t``).
+        weights: ``(S, B, N, P)`` each observer's adaptive parameters, flattened.
+        x_goal: ``(B, n)`` destination; ``position_indices``: position entries of the state.
+        meta: JSON-able facts of the run (scenario, mode, safety_radius, dt, ...).
+    """
+
+    t: torch.Tensor
+    x: torch.Tensor
+    z: torch.Tensor
+    zhat: torch.Tensor
+    weight_norm: torch.Tensor
+    h_true: torch.Tensor
+    h_est: torch.Tensor
+    margin: torch.Tensor
+    distance: torch.Tensor
+    delta: torch.Tensor
+    u: torch.Tensor
+    u_nom: torch.Tensor
+    qp_status: torch.Tensor
+    objective: torch.Tensor
+    weight_t: torch.Tensor
+    weights: torch.Tensor
+    x_goal: torch.Tensor
+    position_indices: tuple[int, ...] = (0, 1)
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def batch(self) -> int:
+        return self.x.shape[1]
+
+    @property
+    def n_agents(self) -> int:
+        return self.z.shape[2]
+
+    def scenario(self, b: int) -> SimulationRecord:
+        """The record of scenario ``b`` alone (batch dimension kept, of size 1)."""
+        kwargs = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("t", "weight_t", "position_indices", "meta"):
+                kwargs[f.name] = value
+            elif f.name == "x_goal":
+                kwargs[f.name] = value[b : b + 1]
+            else:
+                kwargs[f.name] = value[:, b : b + 1]
+        return SimulationRecord(**kwargs)
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        return {f.name: getattr(self, f.name) for f in fields(self) if isinstance(getattr(self, f.name), torch.Tensor)}
