@@ -70,9 +70,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = args.out or _default_out(args.scenario, cfg.mode)
     bank = None
     if args.observer_checkpoint is not None:
-        from .checkpoints import load_observer_for
+        from .checkpoints import warm_start_bank
 
-        bank = load_observer_for(args.observer_checkpoint, cfg)
+        bank = warm_start_bank(cfg, args.observer_checkpoint)
     result = run_experiment(cfg, out, bank=bank, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
                             progress=not args.quiet)
     _print_summary(result.summary)
@@ -101,6 +101,7 @@ def cmd_train_observer(args: argparse.Namespace) -> int:
 
     cfg = _config(args)
     summary = train_observer(cfg, args.out, progress=not args.quiet)
+
     print(f"saved the trained observers of {cfg.name} to {args.out} "
           f"(final |z - zhat| per agent: {[round(e, 4) for e in summary['final_est_error']]})")
     return 0

@@ -11,6 +11,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from ..control.config import ControllerConfig
 from ..exceptions import ConfigError
 from ..observers.config import FULL_STATE_C, POSITIONS_C, LawConfig, ObserverConfig
 from ..registry import Registry
@@ -22,6 +23,9 @@ SCENARIOS: Registry[Callable[[], ScenarioConfig]] = Registry("scenario")
 PAPER_Z0 = [[10.2, 4.0, 0.0, 0.0], [8.5, 6.0, 0.0, 0.0], [14.0, 7.0, 0.0, 0.0], [9.5, 8.5, 0.0, 0.0]]
 PAPER_GOALS = [[11.2, 9.5], [13.5, 4.0], [9.0, 5.0], [12.5, 6.0]]
 PAPER_SWIRL = [0.15, -0.1, 0.1, -0.15]
+# The scenarios' barrier: the paper's margin on a position-only barrier of relative degree 2 [choice]
+# (the paper's full-state norm, barrier "aicbf", does not keep positions apart; docs/paper-mapping.md).
+DEFAULT_BARRIER = "position_hocbf"
 # The observers' input normalisation for the paper's arena (x in [8, 14], y in [3, 10]).
 ARENA_OFFSET = [11.0, 6.5, 0.0, 0.0]
 ARENA_SCALE = [3.0, 3.5, 1.5, 1.5]
@@ -48,6 +52,7 @@ def paper(full_output: bool = False) -> ScenarioConfig:
         ),
         observer=_observer(full_output),
         law=LawConfig(),
+        controller=ControllerConfig(barrier=DEFAULT_BARRIER),
     )
 
 
@@ -73,7 +78,8 @@ def paper_same_goal(full_output: bool = False) -> ScenarioConfig:
 
 
 def fig11(full_output: bool = False) -> ScenarioConfig:
-    """Fig. 11: two external UAVs; UAV-1 crosses the local path early, the estimates start poor."""
+    """Fig. 11: the paper's UAV-1 and UAV-2 starts; UAV-1 flies left across the local path at once
+    (t < 1 s), UAV-2 right across it later; the observers start 1.3 m and 0.7 m off."""
     cfg = paper(full_output)
     cfg.name = "fig11" + ("/full-output" if full_output else "")
     cfg.description = (
@@ -81,10 +87,10 @@ def fig11(full_output: bool = False) -> ScenarioConfig:
         "initial estimate; UAV-2 crosses later"
     )
     cfg.external = ExternalConfig(
-        z0=[[11.5, 3.2, 0.0, 0.0], [13.5, 7.8, 0.0, 0.0]],
-        goals=[[8.5, 6.0], [9.5, 7.0]],
-        swirl=[0.1, -0.1],
-        estimate_offset=[[1.2, -1.0, 0.0, 0.0], [0.6, -0.6, 0.0, 0.0]],
+        z0=[row[:] for row in PAPER_Z0[:2]],
+        goals=[[7.5, 3.6], [13.0, 7.5]],
+        swirl=PAPER_SWIRL[:2],
+        estimate_offset=[[1.0, -0.8, 0.0, 0.0], [0.5, -0.5, 0.0, 0.0]],
     )
     return cfg
 
