@@ -1,3 +1,40 @@
-"""aicbf-torch: NN adaptive observers and adaptive interplay control barrier functions in PyTorch."""
+"""aicbf-torch: NN adaptive observers and adaptive interplay control barrier functions in PyTorch.
+
+The main entry points::
+
+    from aicbf_torch import get_scenario, simulate
+    result = simulate(get_scenario("paper/full-output"))
+"""
 
 __version__ = "0.1.0"
+
+from .barriers import FunctionBarrier, make_barrier
+from .checkpoints import load_observer, save_observer, train_observer
+from .control import ControllerConfig, SafetyController
+from .experiment import compare_modes, run_experiment
+from .laws import PaperLaw, StaticGradientLaw
+from .observers import LawConfig, ObserverBank, ObserverConfig
+from .scenarios import ScenarioConfig, get_scenario
+from .sim.closed_loop import build_simulation, simulate
+
+__all__ = [
+    "ControllerConfig",
+    "FunctionBarrier",
+    "LawConfig",
+    "ObserverBank",
+    "ObserverConfig",
+    "PaperLaw",
+    "SafetyController",
+    "ScenarioConfig",
+    "StaticGradientLaw",
+    "__version__",
+    "build_simulation",
+    "compare_modes",
+    "get_scenario",
+    "load_observer",
+    "make_barrier",
+    "run_experiment",
+    "save_observer",
+    "simulate",
+    "train_observer",
+]

@@ -107,6 +107,21 @@ def cmd_train_observer(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_claims(args: argparse.Namespace) -> int:
+    from .claims import evaluate, markdown_table, run_all, update_document
+    from .experiment import write_json
+
+    rows = evaluate(run_all())
+    table = markdown_table(rows)
+    print(table)
+    if args.update is not None:
+        update_document(args.update, table)
+        print(f"updated the claims table of {args.update}")
+    if args.json is not None:
+        write_json(args.json, rows)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="aicbf", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -122,6 +137,11 @@ def build_parser() -> argparse.ArgumentParser:
     compare = sub.add_parser("compare", help="run the three modes and draw the Fig. 11 comparison")
     _add_common(compare)
     compare.set_defaults(func=cmd_compare)
+
+    claims = sub.add_parser("claims", help="measure the paper's claims on the shipped scenarios (table)")
+    claims.add_argument("--update", type=Path, help="rewrite the claims table of this markdown file")
+    claims.add_argument("--json", type=Path, help="also write the rows as JSON")
+    claims.set_defaults(func=cmd_claims)
 
     train = sub.add_parser("train-observer", help="run a scenario and save its trained observers")
     train.add_argument("scenario", help="scenario name (see `aicbf list`)")

@@ -1,9 +1,15 @@
 #!/usr/bin/env bash
-# Installs aicbf-torch with its test tools; takes torch 2.13.0 (CPU build) when no torch is present.
+# Installs aicbf-torch; takes torch 2.13.0 (CPU build) when no torch is present.
+#   bash scripts/setup.sh          the package and its runtime dependencies
+#   bash scripts/setup.sh --dev    also the test tools and the optional backends the tests use
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 if ! "$PY" -c "import torch" >/dev/null 2>&1; then
     "$PY" -m pip install --quiet "torch==2.13.0"
 fi
-"$PY" -m pip install --quiet -e ".[dev]"
+if [ "${1:-}" = "--dev" ]; then
+    "$PY" -m pip install --quiet -e ".[dev]"
+else
+    "$PY" -m pip install --quiet -e .
+fi
