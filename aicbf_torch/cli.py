@@ -143,6 +143,10 @@ def build_parser() -> argparse.ArgumentParser:
     claims.add_argument("--json", type=Path, help="also write the rows as JSON")
     claims.set_defaults(func=cmd_claims)
 
+    from .sweeps import add_ablate_command
+
+    add_ablate_command(sub)
+
     train = sub.add_parser("train-observer", help="run a scenario and save its trained observers")
     train.add_argument("scenario", help="scenario name (see `aicbf list`)")
     train.add_argument("--out", type=Path, required=True, help="checkpoint file (.safetensors)")

@@ -1,0 +1,43 @@
+"""Ablation sweeps: TOML sweep files, local and Ray backends, resumable results, reports.
+
+>>> from aicbf_torch.sweeps import load_sweep, run_sweep, read_rows
+>>> sweep = load_sweep("notebooks/sweeps/activation_width.toml")  # doctest: +SKIP
+>>> outcome = run_sweep(sweep, "runs/sweep", workers=2)  # doctest: +SKIP
+>>> rows = read_rows("runs/sweep/results.jsonl")  # doctest: +SKIP
+
+The command line is ``aicbf ablate SWEEP.toml --out DIR`` (:func:`add_ablate_command`).
+"""
+
+from .cli import add_ablate_command, cmd_ablate
+from .report import plot_axis, summary_markdown, write_reports
+from .results import VOLATILE_FIELDS, ResultStore, comparable_row, latest_rows, read_rows, rows_to_csv
+from .runner import BACKENDS, RunTask, SweepOutcome, execute_run, run_metrics, run_sweep, time_to_converge
+from .spec import AXIS_KEYS, RunSpec, Sweep, config_hash, dry_build, load_sweep, parse_sweep
+
+__all__ = [
+    "AXIS_KEYS",
+    "BACKENDS",
+    "VOLATILE_FIELDS",
+    "ResultStore",
+    "RunSpec",
+    "RunTask",
+    "Sweep",
+    "SweepOutcome",
+    "add_ablate_command",
+    "cmd_ablate",
+    "comparable_row",
+    "config_hash",
+    "dry_build",
+    "execute_run",
+    "latest_rows",
+    "load_sweep",
+    "parse_sweep",
+    "plot_axis",
+    "read_rows",
+    "rows_to_csv",
+    "run_metrics",
+    "run_sweep",
+    "summary_markdown",
+    "time_to_converge",
+    "write_reports",
+]

@@ -1,0 +1,214 @@
+"""``DIR/results.jsonl``: one JSON line per finished run, appended durably by the sweep's parent process.
+
+A row (``json.loads`` of one line)::
+
+    {"run_id": "3f2a...", "index": 0, "sweep": "activation-width", "scenario": "paper",
+     "status": "ok",                       # or "failed" (then "error" holds the message)
+     "params": {"activation": "tanh", "width": 16, "seed": 0},
+     "overrides": {"T": 2.0, "observer.activation": "tanh", "observer.width": 16, "seed": 0},
+     "metrics": {"est_error_rms": ..., "time_to_converge": ..., ...},
+     "artifacts": {"tensorboard": "tb/3f2a...", "checkpoint": null},
+     "timing": {"wall_time_s": ..., "sim_wall_time_s": ...},
+     "warnings": ["..."]}
+
+``timing``, ``warnings`` and ``traceback`` depend on the machine and the worker process;
+:func:`comparable_row` drops them so rows of two backends compare equal.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import warnings
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from ..exceptions import SweepError
+
+RESULTS_NAME = "results.jsonl"
+CSV_NAME = "results.csv"
+VOLATILE_FIELDS = ("timing", "warnings", "traceback")
+"""Row fields that depend on the machine or worker, left out by :func:`comparable_row`."""
+
+
+def comparable_row(row: Mapping[str, Any]) -> dict[str, Any]:
+    """``row`` without its wall-clock and worker-dependent fields (:data:`VOLATILE_FIELDS`)."""
+    return {k: v for k, v in row.items() if k not in VOLATILE_FIELDS}
+
+
+def json_clean(value: Any) -> Any:
+    """``value`` with non-finite floats replaced by ``None`` (strict JSON), tuples as lists."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {str(k): json_clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_clean(v) for v in value]
+    return value
+
+
+def read_rows(path: str | Path, repair: bool = False) -> list[dict[str, Any]]:
+    """Every complete row of a ``results.jsonl`` file, in file order ([] if it does not exist).
+
+    A last line cut short (the sweep was killed while writing it) is skipped with a warning;
+    with ``repair`` the file is truncated to its last complete line so appends stay line-aligned.
+    A broken line elsewhere is skipped with a warning.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / RESULTS_NAME
+    if not path.exists():
+        return []
+    data = path.read_bytes()
+    rows: list[dict[str, Any]] = []
+    lines = data.split(b"\n")
+    tail = lines.pop()  # the part after the last newline: b"" for a clean file
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            warnings.warn(f"{path}: line {number} is not a JSON row and is skipped", stacklevel=2)
+            continue
+        if isinstance(row, dict) and "run_id" in row:
+            rows.append(row)
+        else:
+            warnings.warn(f"{path}: line {number} is not a sweep row (no run_id) and is skipped", stacklevel=2)
+    if tail.strip():
+        warnings.warn(
+            f"{path}: the last line is incomplete (the sweep was stopped while writing it); its run will be redone",
+            stacklevel=2,
+        )
+        if repair:
+            with open(path, "r+b") as fh:
+                fh.truncate(len(data) - len(tail))
+                fh.flush()
+                os.fsync(fh.fileno())
+    return rows
+
+
+def latest_rows(rows: Iterable[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """``{run_id: row}`` keeping the last row of each run (a retried failure supersedes the failure)."""
+    out: dict[str, dict[str, Any]] = {}
+    for row in rows:
+        out[row["run_id"]] = dict(row)
+    return out
+
+
+class ResultStore:
+    """Appends rows to ``DIR/results.jsonl``: one ``write`` per line, then flush and ``fsync``.
+
+    Only one process may write a store at a time; :meth:`open` takes an exclusive lock on
+    ``DIR/.results.lock`` (POSIX) and refuses a second writer with :class:`SweepError`.
+    """
+
+    def __init__(self, out_dir: str | Path) -> None:
+        self.out_dir = Path(out_dir)
+        self.path = self.out_dir / RESULTS_NAME
+        self._fd: int | None = None
+        self._lock_fd: int | None = None
+
+    def open(self) -> list[dict[str, Any]]:
+        """Lock the store, repair a cut-off last line and return the rows already written."""
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self._lock()
+        rows = read_rows(self.path, repair=True)
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        return rows
+
+    def _lock(self) -> None:
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: no lock
+            return
+        fd = os.open(self.out_dir / ".results.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(fd)
+            raise SweepError(
+                f"another sweep is writing to {self.out_dir}; wait for it to finish or use another --out"
+            ) from exc
+        self._lock_fd = fd
+
+    def append(self, row: Mapping[str, Any]) -> None:
+        """Write ``row`` as one JSON line and make it durable before returning."""
+        if self._fd is None:
+            raise SweepError("the result store is not open; call open() first")
+        line = json.dumps(json_clean(dict(row)), sort_keys=True, allow_nan=False, separators=(",", ":")) + "\n"
+        data = line.encode()
+        written = 0
+        while written < len(data):
+            written += os.write(self._fd, data[written:])
+        os.fsync(self._fd)
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    def __enter__(self) -> ResultStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+METRIC_COLUMNS = (
+    "est_error_rms",
+    "est_error_rms_position",
+    "final_est_error",
+    "time_to_converge",
+    "converged",
+    "collisions",
+    "min_true_distance",
+    "min_true_h",
+    "min_est_h",
+    "goal_error",
+    "reached_goal",
+    "margin_validity",
+    "qp_failures",
+    "cbf_relaxed_steps",
+    "max_delta",
+)
+
+
+def rows_to_csv(rows: Sequence[Mapping[str, Any]], param_names: Sequence[str]) -> str:
+    """CSV text: ``run_id, index, status, <params>, <metrics>, wall_time_s, error``, one line per row."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(["run_id", "index", "status", *param_names, *METRIC_COLUMNS, "wall_time_s", "error"])
+    for row in rows:
+        params, metrics = row.get("params", {}), row.get("metrics") or {}
+        writer.writerow(
+            [row["run_id"], row.get("index"), row.get("status")]
+            + [_cell(params.get(p)) for p in param_names]
+            + [_cell(metrics.get(m)) for m in METRIC_COLUMNS]
+            + [_cell((row.get("timing") or {}).get("wall_time_s")), row.get("error") or ""]
+        )
+    return buf.getvalue()
+
+
+def _cell(value: Any) -> Any:
+    if value is None:
+        return ""
+    if isinstance(value, (list, dict)):
+        return json.dumps(value)
+    return value
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file and a rename."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
