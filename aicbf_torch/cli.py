@@ -143,9 +143,11 @@ def build_parser() -> argparse.ArgumentParser:
     claims.add_argument("--json", type=Path, help="also write the rows as JSON")
     claims.set_defaults(func=cmd_claims)
 
+    from .bench import add_bench_command
     from .sweeps import add_ablate_command
 
     add_ablate_command(sub)
+    add_bench_command(sub)
 
     train = sub.add_parser("train-observer", help="run a scenario and save its trained observers")
     train.add_argument("scenario", help="scenario name (see `aicbf list`)")

@@ -43,6 +43,24 @@ class Barrier:
     def __call__(self, x: torch.Tensor, zhat: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:
         return self.h(x, zhat, margin)
 
+    def values(self, x: torch.Tensor, zhat: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:
+        """``h`` of every pair: ``x (B, n)``, ``zhat (B, N, n)``, ``margin (B, N)`` -> ``(B, N)``.
+
+        ``vmap`` of :meth:`h` by default; shipped barriers override it in closed form.
+        """
+        return torch.func.vmap(torch.func.vmap(self.h, in_dims=(None, 0, 0)))(x, zhat, margin)
+
+    def lie_terms(
+        self, x: torch.Tensor, zhat: torch.Tensor, margin: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | float, torch.Tensor] | None:
+        """Closed-form ``(dh/dx (B, N, n), dh/dzhat (B, N, n), dh/dmargin, h (B, N))``, or ``None``.
+
+        ``None`` (the default) makes :func:`~aicbf_torch.barriers.lie.barrier_rows` use autograd;
+        a barrier with a hand derivation returns it here (``dh/dmargin`` may be a number). A test
+        must show it equals the autograd terms.
+        """
+        return None
+
     def default_zhat_ddot(self, zhat_dot: torch.Tensor) -> torch.Tensor:
         """``zhat''`` ``(B, N, n)`` used by a relative-degree-2 row when none is given: zero."""
         return torch.zeros_like(zhat_dot)

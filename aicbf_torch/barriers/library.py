@@ -13,7 +13,7 @@ import torch
 
 from ..exceptions import ConfigError
 from .base import BARRIERS, Barrier
-from .class_k import ClassK, LinearClassK
+from .class_k import ClassK, CubicClassK, LinearClassK
 from .norms import NORM_EPS, safe_norm
 
 
@@ -39,6 +39,43 @@ class AICBF(Barrier):
 
     def h(self, x: torch.Tensor, zhat: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:
         return safe_norm(x - zhat, eps=self.norm_eps) - margin - self.r_min
+
+    def _margin_slope(self) -> float | None:
+        """``dh/dmargin`` of the shipped ``h`` (-1 here, 0 for :class:`PlainCBF`); ``None`` if ``h`` is overridden."""
+        h = type(self).h
+        if h is AICBF.h:
+            return -1.0
+        if h is PlainCBF.h:
+            return 0.0
+        return None
+
+    def _norms(self, x: torch.Tensor, zhat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``d = x - zhat (B, N, n)``, ``safe_norm(d) (B, N)`` and the gradient's divisor ``(B, N)``."""
+        d = x.unsqueeze(-2) - zhat  # (B, N, n)
+        sq = (d * d).sum(-1)  # (B, N)
+        eps = self.norm_eps
+        outside = sq > eps * eps
+        root = torch.sqrt(torch.where(outside, sq, eps * eps))  # |d|, or eps on the quadratic cap
+        return d, torch.where(outside, root, sq / (2.0 * eps) + 0.5 * eps), root
+
+    def values(self, x: torch.Tensor, zhat: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:
+        slope = self._margin_slope()
+        if slope is None or x.ndim != 2:
+            return super().values(x, zhat, margin)
+        _, norm, _ = self._norms(x, zhat)
+        return (norm - margin - self.r_min) if slope else (norm - self.r_min)
+
+    def lie_terms(
+        self, x: torch.Tensor, zhat: torch.Tensor, margin: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, float, torch.Tensor] | None:
+        """``dh/dx = (x - zhat) / |x - zhat|`` (``/ norm_eps`` on the cap), ``dh/dzhat = -dh/dx``."""
+        slope = self._margin_slope()
+        if slope is None or x.ndim != 2:
+            return None
+        d, norm, root = self._norms(x, zhat)
+        hx = d / root.unsqueeze(-1)  # (B, N, n)
+        h = (norm - margin - self.r_min) if slope else (norm - self.r_min)
+        return hx, -hx, slope, h
 
     @classmethod
     def from_settings(
@@ -122,6 +159,68 @@ class PositionHOCBF(Barrier):
     def h(self, x: torch.Tensor, zhat: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:
         idx = list(self.position_indices)
         return safe_norm(x[..., idx] - zhat[..., idx], eps=self.norm_eps) - margin - self.r_min
+
+    def values(self, x: torch.Tensor, zhat: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:
+        if type(self).h is not PositionHOCBF.h or x.ndim != 2:
+            return super().values(x, zhat, margin)
+        sel, _ = self._selection(zhat)
+        return safe_norm(x[:, None, sel] - zhat[..., sel], eps=self.norm_eps) - margin - self.r_min
+
+    def psi_terms(
+        self,
+        x: torch.Tensor,
+        f: torch.Tensor,
+        f_jacobian: torch.Tensor,
+        zhat: torch.Tensor,
+        zhat_dot: torch.Tensor,
+        margin: torch.Tensor,
+        margin_dot: torch.Tensor,
+    ) -> tuple[torch.Tensor, ...] | None:
+        """Closed-form ``(dpsi/dx, dpsi/dzhat, dpsi/dzhat', dpsi/dmargin, psi, h)`` of the HOCBF row.
+
+        With ``d = p - phat``, ``nu = d / |d|`` and ``r = f(x)[pos] - zhat'[pos]``:
+        ``psi = nu . r - margin' + alpha1(h)``; ``dnu/dd = (I - nu nu^T) / |d|`` (``I / eps`` on
+        :func:`safe_norm`'s cap). Needs ``df/dx`` ``(B, n, n)`` and a linear or cubic ``alpha1``;
+        returns ``None`` otherwise (autograd is used).
+        """
+        a1 = self.alpha1
+        if type(self).h is not PositionHOCBF.h or type(a1) not in (LinearClassK, CubicClassK) or x.ndim != 2:
+            return None
+        sel, E = self._selection(zhat)
+        d = x[:, None, sel] - zhat[..., sel]  # (B, N, k)
+        sq = (d * d).sum(-1)
+        eps = self.norm_eps
+        outside = sq > eps * eps
+        root = torch.sqrt(torch.where(outside, sq, eps * eps))  # (B, N)
+        norm = torch.where(outside, root, sq / (2.0 * eps) + 0.5 * eps)
+        h = norm - margin - self.r_min
+        nu = d / root.unsqueeze(-1)  # (B, N, k)
+        r = f[:, None, sel] - zhat_dot[..., sel]  # (B, N, k)
+        nu_r = (nu * r).sum(-1)  # (B, N)
+        curv = (r - outside.to(r.dtype).unsqueeze(-1) * nu * nu_r.unsqueeze(-1)) / root.unsqueeze(-1)  # (dnu/dd) r
+        slope = a1.gain if type(a1) is LinearClassK else 3.0 * a1.gain * h * h  # alpha1'(h)
+        slope_ = slope.unsqueeze(-1) if isinstance(slope, torch.Tensor) else slope
+        psi = nu_r - margin_dot + a1(h)
+        # E (k, n) places position entries into the state: v @ E puts v at position_indices
+        t = torch.matmul(curv + slope_ * nu, E)  # (B, N, n)
+        px = t + torch.matmul(nu, torch.matmul(E, f_jacobian))  # + (df/dx)^T [nu at positions]
+        pz = -t
+        pzd = -torch.matmul(nu, E)
+        pm = -slope if isinstance(slope, torch.Tensor) else torch.full_like(h, -slope)
+        return px, pz, pzd, pm, psi, h
+
+    def _selection(self, like: torch.Tensor) -> tuple[slice | list[int], torch.Tensor]:
+        """Position indexer (a slice when contiguous) and the ``(k, n)`` placement matrix, cached."""
+        key = (like.shape[-1], like.dtype, like.device)
+        cache = self.__dict__.setdefault("_selection_cache", {})
+        if key not in cache:
+            idx = list(self.position_indices)
+            sel: slice | list[int] = slice(idx[0], idx[0] + len(idx)) if idx == list(
+                range(idx[0], idx[0] + len(idx))) else idx
+            E = torch.zeros(len(idx), key[0], dtype=like.dtype, device=like.device)
+            E[range(len(idx)), idx] = 1.0
+            cache[key] = (sel, E)
+        return cache[key]
 
     def default_zhat_ddot(self, zhat_dot: torch.Tensor) -> torch.Tensor:
         """``(B, N, n)``: ``zhat_dot``'s velocity entries placed at the position entries, zero elsewhere."""

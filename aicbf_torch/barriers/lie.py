@@ -137,6 +137,7 @@ def barrier_rows(
     f_fn: StateFn | None = None,
     zhat_ddot: torch.Tensor | None = None,
     validate: bool = True,
+    f_jacobian: Callable[[torch.Tensor], torch.Tensor | None] | None = None,
 ) -> BarrierRows:
     """All terms of the barrier rows for a batch of scenarios (see the module docstring).
 
@@ -155,6 +156,8 @@ def barrier_rows(
         zhat_ddot: ``zhat''`` ``(B, N, n)`` for a relative-degree-2 barrier; default
             ``barrier.default_zhat_ddot(zhat_dot)``.
         validate: check shapes and finiteness (raises :class:`ShapeError`, :class:`MeasurementError`).
+        f_jacobian: ``x (B, n) -> df/dx (B, n, n)`` (or ``None``); with it a relative-degree-2
+            barrier that has a closed-form ``psi_terms`` skips autograd.
 
     Returns:
         the :class:`BarrierRows`; dtype and device follow ``x``.
@@ -168,11 +171,15 @@ def barrier_rows(
         return BarrierRows.empty(batch, m, x)
     md = margin_dot if margin_dot is not None else torch.zeros_like(margin)  # (B, N)
     if barrier.relative_degree == 1:
-        per_pair = grad_and_value(barrier.h, argnums=(0, 1, 2))
-        (hx, hz, hm), h = vmap(vmap(per_pair, in_dims=(None, 0, 0)))(x, zhat, margin)
+        terms = barrier.lie_terms(x, zhat, margin)
+        if terms is None:
+            per_pair = grad_and_value(barrier.h, argnums=(0, 1, 2))
+            (hx, hz, hm), h = vmap(vmap(per_pair, in_dims=(None, 0, 0)))(x, zhat, margin)
+        else:
+            hx, hz, hm, h = terms
         # hx, hz (B, N, n); hm, h (B, N)
-        lf = torch.einsum("bkn,bn->bk", hx, f)  # (B, N)
-        lg = torch.einsum("bkn,bnm->bkm", hx, g)  # (B, N, m)
+        lf = torch.matmul(hx, f.unsqueeze(-1)).squeeze(-1)  # (B, N)
+        lg = torch.matmul(hx, g)  # (B, N, m)
         lF = (hz * zhat_dot).sum(-1)  # (B, N)
         mterm = hm * md if margin_dot is not None else torch.zeros_like(h)
         return BarrierRows(h, lf, lg, lF, mterm, class_k(h))
@@ -189,12 +196,21 @@ def barrier_rows(
         psi = hx @ f_single(xi) + hz @ zdi + hm * mdi + alpha1(h)
         return psi, h
 
-    per_pair = grad_and_value(psi1, argnums=(0, 1, 2, 3), has_aux=True)
-    mapped = vmap(vmap(per_pair, in_dims=(None, 0, 0, 0, 0)))
-    (px, pz, pzd, pm), (psi, h) = mapped(x, zhat, zhat_dot, margin, md)
+    terms = None
+    psi_terms = getattr(barrier, "psi_terms", None)
+    if psi_terms is not None and f_jacobian is not None:
+        jac = f_jacobian(x)  # (B, n, n) or None
+        if jac is not None:
+            terms = psi_terms(x, f, jac, zhat, zhat_dot, margin, md)
+    if terms is not None:
+        px, pz, pzd, pm, psi, h = terms
+    else:
+        per_pair = grad_and_value(psi1, argnums=(0, 1, 2, 3), has_aux=True)
+        mapped = vmap(vmap(per_pair, in_dims=(None, 0, 0, 0, 0)))
+        (px, pz, pzd, pm), (psi, h) = mapped(x, zhat, zhat_dot, margin, md)
     # px, pz, pzd (B, N, n); pm, psi, h (B, N)
-    lf = torch.einsum("bkn,bn->bk", px, f)  # (B, N)
-    lg = torch.einsum("bkn,bnm->bkm", px, g)  # (B, N, m)
+    lf = torch.matmul(px, f.unsqueeze(-1)).squeeze(-1)  # (B, N)
+    lg = torch.matmul(px, g)  # (B, N, m)
     lF = (pz * zhat_dot).sum(-1) + (pzd * zdd).sum(-1)  # (B, N)
     mterm = pm * md if margin_dot is not None else torch.zeros_like(h)
     return BarrierRows(h, lf, lg, lF, mterm, class_k(psi), psi=psi)

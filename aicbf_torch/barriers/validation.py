@@ -18,6 +18,20 @@ def check_finite(name: str, t: torch.Tensor) -> None:
         )
 
 
+def check_all_finite(named: list[tuple[str, torch.Tensor]]) -> None:
+    """:func:`check_finite` of every ``(name, tensor)`` with one device sync when all are finite.
+
+    The first non-finite tensor in ``named`` order raises, with :func:`check_finite`'s message.
+    """
+    if not named:
+        return
+    flat = torch.cat([t.detach().reshape(-1).to(named[0][1].dtype) for _, t in named])
+    if bool(torch.isfinite(flat).all()):
+        return
+    for name, t in named:
+        check_finite(name, t)
+
+
 def check_shape(name: str, t: torch.Tensor, expected: tuple[int, ...], meaning: str) -> None:
     """Raise :class:`ShapeError` unless ``t.shape == expected``; ``meaning`` spells the layout."""
     if tuple(t.shape) != tuple(expected):

@@ -55,7 +55,7 @@ class CLF(torch.nn.Module):
     def forward(self, x: torch.Tensor, f: torch.Tensor, g: torch.Tensor) -> CLFTerms:
         """CLF terms for states ``x`` ``(B, n)``, ``f(x)`` ``(B, n)``, ``g(x)`` ``(B, n, m)``."""
         dV, V = vmap(grad_and_value(self.value))(x, self._destinations(x))  # (B, n), (B,)
-        return CLFTerms(V, (dV * f).sum(-1), torch.einsum("bn,bnm->bm", dV, g))
+        return CLFTerms(V, (dV * f).sum(-1), torch.matmul(dV.unsqueeze(-2), g).squeeze(-2))
 
 
 class QuadraticCLF(CLF):
@@ -94,9 +94,9 @@ class QuadraticCLF(CLF):
     def forward(self, x: torch.Tensor, f: torch.Tensor, g: torch.Tensor) -> CLFTerms:
         e = x - self._destinations(x)  # (B, n)
         P = self.P.to(dtype=x.dtype, device=x.device)
-        Pe = torch.einsum("nk,bk->bn", P, e) if P.ndim == 2 else torch.einsum("bnk,bk->bn", P, e)  # (B, n)
+        Pe = e @ P.T if P.ndim == 2 else torch.matmul(P, e.unsqueeze(-1)).squeeze(-1)  # (B, n)
         dV = 2.0 * Pe  # (B, n)
-        return CLFTerms((e * Pe).sum(-1), (dV * f).sum(-1), torch.einsum("bn,bnm->bm", dV, g))
+        return CLFTerms((e * Pe).sum(-1), (dV * f).sum(-1), torch.matmul(dV.unsqueeze(-2), g).squeeze(-2))
 
 
 def closed_loop_matrix(dynamics: ControlAffine, nominal: NominalController) -> torch.Tensor:

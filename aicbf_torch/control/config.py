@@ -41,7 +41,10 @@ class ControllerConfig:
 
     Attributes:
         barrier: registered barrier name (``aicbf``, ``cbf``, ``none``, ``position_hocbf``).
-        solver: qpsolvers backend (``piqp`` default; any name in ``qpsolvers.available_solvers``).
+        solver: ``piqp`` (default, called directly), any name in ``qpsolvers.available_solvers``,
+            ``torch_batched`` (all scenarios' QPs in one batched torch interior point, see
+            :mod:`aicbf_torch.control.batched_qp`) or ``auto`` (PIQP below
+            ``control.qp.AUTO_BATCH_THRESHOLD`` scenarios, ``torch_batched`` from there on).
         p: weight of ``delta^2`` in eq. (38) (paper: 0.5).
         clf: ``lyapunov`` (``V = e^T P e``, the scenarios' default) or ``paper`` (``V = 1/2 e^T e``).
         clf_rate: ``c`` of the CLF row ``Lf_V + Lg_V u + c V <= delta``.

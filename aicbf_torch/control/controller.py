@@ -21,7 +21,7 @@ from ..barriers.class_k import make_class_k
 from ..barriers.library import make_barrier
 from ..barriers.lie import BarrierRows, barrier_rows
 from ..barriers.margin import estimation_margin, estimation_margin_rate
-from ..barriers.validation import check_finite, check_shape, check_tensor
+from ..barriers.validation import check_all_finite, check_finite, check_shape, check_tensor
 from ..dynamics.base import ControlAffine
 from ..exceptions import ConfigError, ShapeError
 from .clf import CLF, CLFS, CLFTerms
@@ -163,7 +163,7 @@ class SafetyController:
         for name, t in named.items():
             if t.dtype != x.dtype or t.device != x.device:
                 raise ShapeError(f"{name} is {t.dtype} on {t.device} but x is {x.dtype} on {x.device}")
-            check_finite(name, t)
+        check_all_finite(list(named.items()))
 
     def rows(
         self,
@@ -185,8 +185,7 @@ class SafetyController:
             )
         x, zhat, zhat_dot, ytilde = x.detach(), zhat.detach(), zhat_dot.detach(), ytilde.detach()
         f, g = self.dynamics.f(x), self.dynamics.g(x)  # (B, n), (B, n, m)
-        check_finite("f(x)", f)
-        check_finite("g(x)", g)
+        check_all_finite([("f(x)", f), ("g(x)", g)])
         margin = estimation_margin(ytilde, cfg.gamma)  # (B, N)
         margin_dot = None
         if cfg.margin_rate and ytilde_dot is not None:
@@ -206,6 +205,7 @@ class SafetyController:
             f_fn=self.dynamics.f,
             zhat_ddot=None if zhat_ddot is None else zhat_ddot.detach(),
             validate=False,
+            f_jacobian=getattr(self.dynamics, "f_jacobian", None),
         )
         return rows, self.clf(x, f, g), f, g
 
@@ -253,7 +253,7 @@ class SafetyController:
             clf_terms.Lg_V,
             clf_terms.Lf_V + self.config.clf_rate * clf_terms.V,
             u_nom,
-            fallback_u=self.fallback(x, u_nom),
+            fallback_u=lambda: self.fallback(x, u_nom),
             h=rows.h,
         )
         result.V = clf_terms.V.detach()

@@ -78,6 +78,8 @@ class FallbackPolicy:
     def __call__(self, x: torch.Tensor, u_nom: torch.Tensor) -> torch.Tensor:
         """Fallback inputs ``(B, m)`` for states ``x`` ``(B, n)`` and nominal inputs ``(B, m)``."""
         u = self.fn(self, x, u_nom)
+        if not (np.isfinite(self.u_min).any() or np.isfinite(self.u_max).any()):
+            return u
         lo = torch.as_tensor(self.u_min, dtype=u.dtype, device=u.device)
         hi = torch.as_tensor(self.u_max, dtype=u.dtype, device=u.device)
         return torch.clamp(u, min=lo, max=hi)

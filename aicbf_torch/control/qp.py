@@ -9,8 +9,11 @@ Variables ``(u, delta)``:
 
 The rows arrive as tensors; they are detached, packed and moved to one float64 numpy array per
 step (one ``.cpu().numpy()``), the row matrices of all scenarios are built with numpy array ops,
-and each scenario's dense QP goes to ``qpsolvers.solve_problem(..., solver=<name>)`` (PIQP by
-default; sparse-only backends get CSC matrices).
+and each scenario's dense QP goes to PIQP's dense solver directly (the default; the same
+``setup`` + ``solve`` calls qpsolvers makes, on a solver object kept per problem size) or to
+``qpsolvers.solve_problem(..., solver=<name>)`` (sparse-only backends get CSC matrices). With
+``solver="torch_batched"`` (or ``"auto"`` for large batches) all scenarios are solved at once in
+torch by :func:`aicbf_torch.control.batched_qp.solve_batched_qp`, with the same policy.
 
 Infeasibility policy (nothing silent, every step is marked in ``QPResult.status``):
 
@@ -29,7 +32,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any
@@ -59,13 +62,22 @@ class QPStatus(IntEnum):
         return self.name.lower()
 
 
+TORCH_SOLVERS = ("torch_batched", "auto")
+"""Solver names beyond qpsolvers' backends: the batched interior point in torch
+(:mod:`aicbf_torch.control.batched_qp`) and ``auto`` (PIQP below ``AUTO_BATCH_THRESHOLD``
+scenarios, the batched solver from there on)."""
+
+AUTO_BATCH_THRESHOLD = 128
+"""``solver="auto"`` uses the batched torch solver for batches of at least this many scenarios."""
+
+
 def check_solver(name: str) -> str:
-    """``name`` if it is an installed qpsolvers backend, else :class:`UnknownNameError` listing them."""
+    """``name`` if it is an installed qpsolvers backend or a torch solver, else :class:`UnknownNameError`."""
     available = list(qpsolvers.available_solvers)
-    if name not in available:
+    if name not in available and name not in TORCH_SOLVERS:
         raise UnknownNameError(
-            f"QP solver {name!r} is not available; installed qpsolvers backends: {', '.join(available)} "
-            f"(install another with pip, e.g. 'pip install piqp')"
+            f"QP solver {name!r} is not available; installed qpsolvers backends: {', '.join(available)}, "
+            f"torch solvers: {', '.join(TORCH_SOLVERS)} (install another with pip, e.g. 'pip install piqp')"
         )
     return name
 
@@ -124,23 +136,34 @@ class QPResult:
     h: torch.Tensor | None = None
     V: torch.Tensor | None = None
     solve_time: float = 0.0
+    codes: np.ndarray | None = None
 
     @property
     def status_code(self) -> torch.Tensor:
         """``(B,)`` int64 :class:`QPStatus` values."""
+        if self.codes is not None:
+            return torch.from_numpy(self.codes)
         return torch.tensor([int(s) for s in self.status], dtype=torch.int64)
+
+    def _count(self, status: QPStatus) -> int:
+        if self.codes is not None:
+            return int(np.count_nonzero(self.codes == int(status)))
+        return sum(s is status for s in self.status)
 
     @property
     def n_optimal(self) -> int:
-        return sum(s is QPStatus.OPTIMAL for s in self.status)
+        return self._count(QPStatus.OPTIMAL)
 
     @property
     def n_relaxed(self) -> int:
-        return sum(s is QPStatus.CBF_RELAXED for s in self.status)
+        return self._count(QPStatus.CBF_RELAXED)
 
     @property
     def n_fallback(self) -> int:
-        return sum(s is QPStatus.FAILED_FALLBACK for s in self.status)
+        return self._count(QPStatus.FAILED_FALLBACK)
+
+
+_STATUSES = tuple(QPStatus)
 
 
 class CbfClfQP:
@@ -187,8 +210,11 @@ class CbfClfQP:
         self.slack_weight = float(slack_weight)
         self.active_tol = float(active_tol)
         self.feasibility_tol = float(feasibility_tol)
-        self.options = {**DEFAULT_SOLVER_OPTIONS.get(solver, {}), **dict(solver_options or {})}
-        self._sparse = solver not in qpsolvers.dense_solvers
+        backend = "piqp" if solver in TORCH_SOLVERS else solver
+        self.options = {**DEFAULT_SOLVER_OPTIONS.get(backend, {}), **dict(solver_options or {})}
+        self._sparse = backend not in qpsolvers.dense_solvers
+        self._piqp_direct = backend == "piqp" and not self._sparse
+        self._piqp: dict[tuple[int, int], Any] = {}  # reused piqp.DenseSolver per problem size
         self.u_min, self.u_max = box_bounds(u_min, u_max, input_dim)
         upper = np.flatnonzero(np.isfinite(self.u_max))
         lower = np.flatnonzero(np.isfinite(self.u_min))
@@ -204,20 +230,52 @@ class CbfClfQP:
         self._P_hard = np.diag(np.r_[np.ones(input_dim), 2.0 * self.p])
         self._P_relaxed: dict[int, np.ndarray] = {}
 
+    def backend(self, batch: int) -> str:
+        """The solver used for a batch of ``batch`` scenarios (``auto`` resolved)."""
+        if self.solver == "auto":
+            return "torch_batched" if batch >= AUTO_BATCH_THRESHOLD else "piqp"
+        return self.solver
+
+    def _piqp_solve(self, P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray) -> np.ndarray | None:
+        """PIQP's dense solver called directly, as qpsolvers calls it, on a solver object kept per size."""
+        import piqp
+
+        key = (q.shape[0], h.shape[0])
+        if key not in self._piqp:
+            new = piqp.DenseSolver()
+            new.settings.verbose = False
+            for name, value in self.options.items():
+                setattr(new.settings, name, value)
+            self._piqp[key] = (new, np.zeros((0, key[0])), np.zeros(0))
+        solver, A0, b0 = self._piqp[key]
+        solver.setup(P, q, A0, b0, G, None, h, None, None)
+        if solver.solve() != piqp.PIQP_SOLVED:
+            return None
+        return np.array(solver.result.x)
+
     def _solve_one(self, P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray) -> np.ndarray | None:
-        if self._sparse:
-            problem = qpsolvers.Problem(scipy.sparse.csc_matrix(P), q, scipy.sparse.csc_matrix(G), h)
-        else:
-            problem = qpsolvers.Problem(P, q, G, h)
         try:
-            sol = qpsolvers.solve_problem(problem, solver=self.solver, **self.options)
+            if self._piqp_direct:
+                x = self._piqp_solve(P, q, G, h)
+                if x is None:
+                    return None
+            else:
+                if self._sparse:
+                    problem = qpsolvers.Problem(scipy.sparse.csc_matrix(P), q, scipy.sparse.csc_matrix(G), h)
+                else:
+                    problem = qpsolvers.Problem(P, q, G, h)
+                sol = qpsolvers.solve_problem(problem, solver=self.solver, **self.options)
+                if not sol.found or sol.x is None:
+                    return None
+                x = sol.x
         except Exception:  # a backend crash counts as a failed solve; the policy handles it
             return None
-        if not sol.found or sol.x is None or not np.all(np.isfinite(sol.x)):
+        if not np.all(np.isfinite(x)):
             return None
-        if h.size and np.max(G @ sol.x - h) > self.feasibility_tol * (1.0 + np.max(np.abs(h))):
+        sol_x = x
+        if h.size and np.max(G @ sol_x - h) > self.feasibility_tol * (1.0 + np.max(np.abs(h))):
             return None
-        return sol.x
+        return sol_x
 
     def _relaxed_P(self, n_rows: int) -> np.ndarray:
         if n_rows not in self._P_relaxed:
@@ -233,10 +291,10 @@ class CbfClfQP:
         clf_drift: torch.Tensor,
         u_nom: torch.Tensor,
         *,
-        fallback_u: torch.Tensor | None = None,
+        fallback_u: torch.Tensor | Callable[[], torch.Tensor] | None = None,
         h: torch.Tensor | None = None,
     ) -> QPResult:
-        """Solve one QP per scenario.
+        """Solve one QP per scenario (PIQP or any qpsolvers backend), or all at once (``torch_batched``).
 
         Args:
             Lg_h: ``(B, N, m)`` barrier rows' input coefficients.
@@ -244,7 +302,8 @@ class CbfClfQP:
             Lg_V: ``(B, m)``.
             clf_drift: ``(B,)`` ``Lf_V + c V`` (row: ``Lg_V u + clf_drift <= delta``).
             u_nom: ``(B, m)`` nominal inputs.
-            fallback_u: ``(B, m)`` inputs applied where even the relaxed QP fails.
+            fallback_u: ``(B, m)`` inputs applied where even the relaxed QP fails (or a function
+                returning them, called only then).
             h: ``(B, N)`` barrier values, stored in the result.
 
         Returns:
@@ -263,6 +322,8 @@ class CbfClfQP:
         ):
             if tuple(t.shape) != shape:
                 raise ShapeError(f"{name} has shape {tuple(t.shape)}, expected {shape}")
+        if self.backend(B) == "torch_batched":
+            return self._solve_batched(Lg_h, cbf_drift, Lg_V, clf_drift, u_nom, fallback_u, h)
         packed = (
             torch.cat([Lg_h.reshape(B, N * m), cbf_drift, Lg_V, clf_drift.reshape(B, 1), u_nom], dim=1)
             .detach()
@@ -319,7 +380,7 @@ class CbfClfQP:
                     f"QP solver {self.solver!r} failed for scenarios {failed} (hard and relaxed); "
                     f"pass fallback_u or choose another solver"
                 )
-            fb = fallback_u.detach().to("cpu", torch.float64).numpy()
+            fb = (fallback_u() if callable(fallback_u) else fallback_u).detach().to("cpu", torch.float64).numpy()
             u[failed] = fb[failed]
             row = np.einsum("bkm,bm->bk", lg[failed], u[failed]) + cd[failed]  # (F, N)
             slack[failed] = np.maximum(-row, 0.0)
@@ -335,11 +396,12 @@ class CbfClfQP:
         def out(a: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
             return torch.as_tensor(a, dtype=dtype or u_nom.dtype, device=u_nom.device)
 
+        codes = np.array([int(s) for s in status], dtype=np.int64)
         return QPResult(
             u=out(u),
             delta=out(delta),
             status=status,
-            found=out(np.array([s is QPStatus.OPTIMAL for s in status]), torch.bool),
+            found=out(codes == int(QPStatus.OPTIMAL), torch.bool),
             active=out(tight[:, :N], torch.bool),
             clf_active=out(tight[:, N], torch.bool),
             box_active=out(lo_hit | hi_hit, torch.bool),
@@ -347,6 +409,112 @@ class CbfClfQP:
             u_nom=u_nom.detach(),
             h=None if h is None else h.detach(),
             solve_time=solve_time,
+            codes=codes,
+        )
+
+    def _box_tensors(self, device: torch.device) -> tuple[torch.Tensor, ...]:
+        """The box rows and touch bounds as float64 tensors on ``device`` (kept per device)."""
+        cache = self.__dict__.setdefault("_box_cache", {})
+        if device not in cache:
+            f64 = dict(dtype=torch.float64, device=device)
+            cache[device] = tuple(
+                torch.as_tensor(a, **f64) for a in (self._G_box, self._h_box, self._lo_touch, self._hi_touch)
+            )
+        return cache[device]
+
+    def _solve_batched(
+        self,
+        Lg_h: torch.Tensor,
+        cbf_drift: torch.Tensor,
+        Lg_V: torch.Tensor,
+        clf_drift: torch.Tensor,
+        u_nom: torch.Tensor,
+        fallback_u: torch.Tensor | Callable[[], torch.Tensor] | None,
+        h: torch.Tensor | None,
+    ) -> QPResult:
+        """All scenarios' QPs in one :func:`~aicbf_torch.control.batched_qp.solve_batched_qp` call, same policy."""
+        from .batched_qp import solve_batched_qp
+
+        B, N, m = Lg_h.shape
+        device = u_nom.device
+        f64 = dict(dtype=torch.float64, device=device)
+        lg, cd, lgv, cld, un = (t.detach().to(**f64) for t in (Lg_h, cbf_drift, Lg_V, clf_drift, u_nom))
+        G_box, h_box, lo_touch, hi_touch = self._box_tensors(device)
+        nb = h_box.shape[0]
+        G = torch.cat(
+            [
+                torch.cat([-lg, lg.new_zeros(B, N, 1)], dim=2),
+                torch.cat([lgv, lgv.new_full((B, 1), -1.0)], dim=1).unsqueeze(1),
+                G_box.expand(B, nb, m + 1),
+            ],
+            dim=1,
+        )  # (B, R, m + 1): rows barriers, CLF, box
+        hv = torch.cat([cd, -cld.unsqueeze(1), h_box.expand(B, nb)], dim=1)  # (B, R)
+        q = torch.cat([-un, un.new_zeros(B, 1)], dim=1)  # (B, m + 1)
+        P = torch.tensor([1.0] * m + [2.0 * self.p], **f64)
+        t0 = time.perf_counter()
+        sol = solve_batched_qp(P, q, G, hv)
+        feas_scale = self.feasibility_tol * (1.0 + hv.abs().amax(-1))
+        ok = sol.converged & torch.isfinite(sol.z).all(-1)
+        ok &= (torch.matmul(G, sol.z.unsqueeze(-1)).squeeze(-1) - hv).amax(-1) <= feas_scale
+        u, delta = sol.z[:, :m].clone(), sol.z[:, m].clone()
+        slack = un.new_zeros(B, N)
+        codes = torch.where(ok, int(QPStatus.OPTIMAL), int(QPStatus.CBF_RELAXED))
+        if not bool(ok.all()):
+            bad = (~ok).nonzero().squeeze(-1)
+            failed = bad
+            if N:
+                F, R = bad.shape[0], G.shape[1]
+                nv = m + 1
+                Gr = G.new_zeros(F, R + N, nv + N)
+                Gr[:, :R, :nv] = G[bad]
+                eye = torch.eye(N, **f64)
+                Gr[:, :N, nv:] = -eye  # barrier rows: -Lg_h u - s <= drift
+                Gr[:, R:, nv:] = -eye  # -s <= 0
+                hr = torch.cat([hv[bad], hv.new_zeros(F, N)], dim=1)
+                qr = torch.cat([q[bad], q.new_zeros(F, N)], dim=1)
+                Pr = torch.cat([P, torch.full((N,), 2.0 * self.slack_weight, **f64)])
+                rel = solve_batched_qp(Pr, qr, Gr, hr)
+                ok_r = rel.converged & torch.isfinite(rel.z).all(-1)
+                viol = (torch.matmul(Gr, rel.z.unsqueeze(-1)).squeeze(-1) - hr).amax(-1)
+                ok_r &= viol <= self.feasibility_tol * (1.0 + hr.abs().amax(-1))
+                good = bad[ok_r]
+                u[good], delta[good] = rel.z[ok_r, :m], rel.z[ok_r, m]
+                slack[good] = rel.z[ok_r, nv:].clamp(min=0.0)
+                failed = bad[~ok_r]
+            if failed.numel():
+                codes[failed] = int(QPStatus.FAILED_FALLBACK)
+                if fallback_u is None:
+                    raise SolverError(
+                        f"QP solver {self.solver!r} failed for scenarios {failed.tolist()} (hard and relaxed); "
+                        f"pass fallback_u or choose another solver"
+                    )
+                fb = (fallback_u() if callable(fallback_u) else fallback_u).detach().to(**f64)
+                u[failed] = fb[failed]
+                row = torch.matmul(lg[failed], u[failed].unsqueeze(-1)).squeeze(-1) + cd[failed]  # (F, N)
+                slack[failed] = (-row).clamp(min=0.0)
+                delta[failed] = ((lgv[failed] * u[failed]).sum(-1) + cld[failed]).clamp(min=0.0)
+        solve_time = time.perf_counter() - t0
+        z = torch.cat([u, delta.unsqueeze(1)], dim=1)  # (B, m + 1)
+        resid = hv - torch.matmul(G, z.unsqueeze(-1)).squeeze(-1)  # (B, R) >= 0 when met
+        resid[:, :N] += slack
+        tight = resid <= self.active_tol * (1.0 + hv.abs())
+        box_hit = (u <= lo_touch) | (u >= hi_touch)  # (B, m)
+        codes_np = codes.cpu().numpy()
+        dtype = u_nom.dtype
+        return QPResult(
+            u=u.to(dtype),
+            delta=delta.to(dtype),
+            status=[_STATUSES[c] for c in codes_np.tolist()],
+            found=codes == int(QPStatus.OPTIMAL),
+            active=tight[:, :N],
+            clf_active=tight[:, N],
+            box_active=box_hit,
+            slack=slack.to(dtype),
+            u_nom=u_nom.detach(),
+            h=None if h is None else h.detach(),
+            solve_time=solve_time,
+            codes=codes_np,
         )
 
     def _solve_relaxed(self, q: np.ndarray, G: np.ndarray, hv: np.ndarray, N: int) -> np.ndarray | None:

@@ -26,6 +26,10 @@ class ControlAffine(torch.nn.Module):
     def g(self, x: torch.Tensor) -> torch.Tensor:  # (B, n) -> (B, n, m)
         raise NotImplementedError
 
+    def f_jacobian(self, x: torch.Tensor) -> torch.Tensor | None:
+        """``df/dx`` ``(B, n, n)`` in closed form, or ``None`` (the default: autograd is used)."""
+        return None
+
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """State derivative ``(B, n)`` for states ``(B, n)`` and inputs ``(B, m)``."""
         self.check_state(x)
@@ -34,7 +38,7 @@ class ControlAffine(torch.nn.Module):
                 f"input u has shape {tuple(u.shape)}, expected {(*x.shape[:-1], self.input_dim)} "
                 f"(batch, input_dim={self.input_dim})"
             )
-        return self.f(x) + torch.einsum("...nm,...m->...n", self.g(x), u)
+        return self.f(x) + torch.matmul(self.g(x), u.unsqueeze(-1)).squeeze(-1)
 
     def check_state(self, x: torch.Tensor) -> None:
         if x.ndim < 1 or x.shape[-1] != self.state_dim:

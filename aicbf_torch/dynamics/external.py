@@ -62,22 +62,34 @@ class ExternalUAVs(AutonomousDynamics):
 
     @property
     def time_varying(self) -> bool:
-        return bool((self.maneuver_amp != 0).any())
+        return self._coefficients()[0]
+
+    def _coefficients(self) -> tuple[bool, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(time_varying, M (N, 2, 2), kv (N, 1), drag (N, 1))``, kept until a buffer changes.
+
+        ``d @ M[i] = -kp_i d + swirl_i J d`` (``J d = [-d_y, d_x]``), so the linear part of the
+        acceleration is one batched product.
+        """
+        bufs = (self.kp, self.kv, self.drag, self.swirl, self.maneuver_amp)
+        key = tuple((id(t), t._version) for t in bufs)
+        cache = self.__dict__.get("_coef_cache")
+        if cache is None or cache[0] != key:
+            kp, kv, drag, swirl, amp = bufs
+            M = torch.stack([torch.stack([-kp, swirl], -1), torch.stack([-swirl, -kp], -1)], -2)  # (N, 2, 2)
+            cache = (key, bufs, bool((amp != 0).any()), M, kv[:, None], drag[:, None])
+            self.__dict__["_coef_cache"] = cache
+        return cache[2], cache[3], cache[4], cache[5]
 
     def forward(self, z: torch.Tensor, t: float | torch.Tensor = 0.0) -> torch.Tensor:
         if z.shape[-1] != 4 or z.shape[-2] != self.n_agents:
             raise ShapeError(f"z has shape {tuple(z.shape)}, expected (B, N, 4) with N = {self.n_agents}")
+        time_varying, M, kv, drag = self._coefficients()
         p, v = z[..., :2], z[..., 2:]
         d = p - self.goals  # (B, N, 2)
-        rot = torch.stack([-d[..., 1], d[..., 0]], dim=-1)
-        speed = v.norm(dim=-1, keepdim=True)
-        acc = (
-            -self.kp[:, None] * d
-            - self.kv[:, None] * v
-            - self.drag[:, None] * v * speed
-            + self.swirl[:, None] * rot
-        )
-        if self.time_varying:
+        speed = v.norm(dim=-1, keepdim=True)  # (B, N, 1)
+        # -kp d + swirl J d - (kv + drag |v|) v
+        acc = torch.addcmul(torch.matmul(d.unsqueeze(-2), M).squeeze(-2), v, torch.addcmul(kv, drag, speed), value=-1.0)
+        if time_varying:
             angle = self.maneuver_freq * torch.as_tensor(t, dtype=z.dtype) + self.maneuver_phase  # (N,)
             acc = acc + self.maneuver_amp[:, None] * torch.stack([angle.sin(), angle.cos()], dim=-1)
         return torch.cat([v, acc], dim=-1)  # (B, N, 4)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ..exceptions import ConfigError
+from ..exceptions import ConfigError, ShapeError
 from ..registry import Registry
 from .base import ControlAffine
 
@@ -30,6 +30,24 @@ class PlanarUAV(ControlAffine):
     def f(self, x: torch.Tensor) -> torch.Tensor:
         v = x[..., 2:4]
         return torch.cat([v, -self.drag * v], dim=-1)
+
+    def f_jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        """``df/dx = [[0, I], [0, -drag I]]`` ``(B, 4, 4)`` (a read-only expanded view)."""
+        J = torch.zeros(4, 4, dtype=x.dtype, device=x.device)
+        J[0, 2] = J[1, 3] = 1.0
+        J[2, 2] = J[3, 3] = -self.drag
+        return J.expand(*x.shape[:-1], 4, 4)
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``[v, -drag v + u]`` ``(B, 4)`` (``f + g u`` in closed form)."""
+        self.check_state(x)
+        if u.shape != (*x.shape[:-1], self.input_dim):
+            raise ShapeError(
+                f"input u has shape {tuple(u.shape)}, expected {(*x.shape[:-1], self.input_dim)} "
+                f"(batch, input_dim={self.input_dim})"
+            )
+        v = x[..., 2:4]
+        return torch.cat([v, torch.add(u, v, alpha=-self.drag)], dim=-1)
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
         g = torch.zeros(*x.shape[:-1], 4, 2, dtype=x.dtype, device=x.device)

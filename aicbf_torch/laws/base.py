@@ -20,12 +20,16 @@ class LawStepResult:
         objective_after: ``J`` after the last update, ``(B, N)``.
         iterations: updates applied to each agent, ``(B, N)`` int.
         skipped: True when no output derivative was available yet (first sample).
+        rates: the observers' ``zhat'`` ``(B, N, n)`` at the bank's estimates and the step's final
+            weights, when the law's objective computed it (``None`` otherwise); the simulator
+            reuses it instead of evaluating the observers again.
     """
 
     objective_before: torch.Tensor
     objective_after: torch.Tensor
     iterations: torch.Tensor
     skipped: bool = False
+    rates: torch.Tensor | None = None
 
 
 class ObserverLaw(torch.optim.Optimizer):
@@ -72,10 +76,15 @@ class ObserverLaw(torch.optim.Optimizer):
         super().__init__(params, dict(alpha=float(alpha), dt=float(dt), delta_th=float(delta_th),
                                       max_iters=int(max_iters)))
         self.bank = bank
+        self._rates: torch.Tensor | None = None
 
     # -- objective ---------------------------------------------------------------------------
     def evaluate(self, y: torch.Tensor, y_dot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``J (B, N)`` and ``dJ/dN (B, N, n)`` at the bank's current estimates and weights."""
+        """``J (B, N)`` and ``dJ/dN (B, N, n)`` at the bank's current estimates and weights.
+
+        An objective that evaluates the observers' ``zhat'`` may store it in ``self._rates``
+        (reported as :attr:`LawStepResult.rates`).
+        """
         raise NotImplementedError
 
     def extra_update(self, y: torch.Tensor, mask: torch.Tensor) -> None:
@@ -89,18 +98,22 @@ class ObserverLaw(torch.optim.Optimizer):
         *,
         y: torch.Tensor | None = None,
         y_dot: torch.Tensor | None = None,
+        check: bool = True,
     ) -> LawStepResult:
+        """One step (see the class docstring); ``check=False`` skips the check of ``y`` (already done)."""
         group = self.param_groups[0]
         rate = group["alpha"] * group["dt"]
         if closure is not None:
             return self._step_closure(closure, rate, group)
         if y is None:
             raise ConfigError("step() needs the measurement y (B, N, p), or a closure")
-        self.bank.check_measurement(y)
+        if check:
+            self.bank.check_measurement(y)
+        self._rates = None
         if y_dot is None:
             if self.needs_output_derivative:
                 J, _ = self.evaluate(y, torch.zeros_like(y))
-                return LawStepResult(J, J, torch.zeros_like(J, dtype=torch.long), skipped=True)
+                return LawStepResult(J, J, torch.zeros_like(J, dtype=torch.long), skipped=True, rates=self._rates)
             y_dot = torch.zeros_like(y)
         self.bank.check_finite("output derivative y_dot", y_dot)
         zhat = self.bank.zhat
@@ -114,9 +127,10 @@ class ObserverLaw(torch.optim.Optimizer):
             grads = self.bank.approximator.vjp(zhat, dJ_dN)
             self._apply(group["params"], grads, mask, rate)
             self.extra_update(y, mask)
-            iterations += mask.long()
+            iterations += mask
+            self._rates = None
             J, dJ_dN = self.evaluate(y, y_dot)
-        return LawStepResult(J0, J, iterations)
+        return LawStepResult(J0, J, iterations, rates=self._rates)
 
     def _step_closure(self, closure: Callable[[], torch.Tensor], rate: float, group: dict) -> LawStepResult:
         params = group["params"]
@@ -145,4 +159,4 @@ class ObserverLaw(torch.optim.Optimizer):
     def _apply(params: list[torch.Tensor], grads: list[torch.Tensor], mask: torch.Tensor, rate: float) -> None:
         for p, g in zip(params, grads, strict=True):
             m = mask.reshape(*mask.shape, *([1] * (p.ndim - 2))).to(p.dtype)
-            p.sub_(rate * m * g)
+            p.addcmul_(m, g, value=-rate)

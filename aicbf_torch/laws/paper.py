@@ -18,8 +18,21 @@ class PaperLaw(ObserverLaw):
     def evaluate(self, y: torch.Tensor, y_dot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         bank = self.bank
         zhat = bank.zhat
-        ytilde = y - zhat @ bank.C.T  # (B, N, p)
-        ytilde_dot = y_dot - bank.rates(zhat, y) @ bank.C.T  # (B, N, p)
-        M = bank.C @ bank.A_c @ bank.C_pinv  # (p, p)
-        e = ytilde_dot - ytilde @ M.T  # (B, N, p)
-        return 0.5 * e.square().sum(-1), -(e @ bank.C)  # (B, N), (B, N, n)
+        CT, MT, neg_C = self._matrices()
+        rates = bank.rates(zhat, y)  # (B, N, n)
+        self._rates = rates
+        # e = (y' - C zhat') - M (y - C zhat)
+        e = (y_dot - rates @ CT) - (y - zhat @ CT) @ MT  # (B, N, p)
+        return 0.5 * (e * e).sum(-1), e @ neg_C  # (B, N), (B, N, n)
+
+    def _matrices(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``C^T``, ``M^T = (C A_c C^+)^T`` and ``-C``, recomputed when the bank's buffers change."""
+        bank = self.bank
+        bufs = (bank.C, bank.A_c, bank.C_pinv)
+        key = tuple((id(t), t._version) for t in bufs)
+        cache = getattr(self, "_matrix_cache", None)
+        if cache is None or cache[0] != key:
+            C, A_c, C_pinv = bufs
+            cache = (key, bufs, C.T, (C @ A_c @ C_pinv).T, -C)
+            self._matrix_cache = cache
+        return cache[2], cache[3], cache[4]

@@ -107,13 +107,42 @@ class LinearInW(Approximator):
             raise ConfigError("input_scale entries must all be > 0")
         self.W = nn.Parameter(torch.zeros(batch, n_agents, w, n, dtype=torch.float64))
 
+    def _folded(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(V / scale)^T (n, l)`` and ``b - V (offset / scale) (l,)``: the normalisation folded in.
+
+        Recomputed whenever one of the four buffers is replaced or changed in place.
+        """
+        bufs = (self.V, self.b, self.input_offset, self.input_scale)
+        key = tuple((id(t), t._version) for t in bufs)
+        cache = self.__dict__.get("_folded_cache")
+        if cache is None or cache[0] != key:
+            V, b, off, scale = bufs
+            VT = (V / scale).T.contiguous()  # (n, l)
+            bias = b - (off / scale) @ V.T  # (l,)
+            cache = (key, bufs, VT, bias)
+            self.__dict__["_folded_cache"] = cache
+        return cache[2], cache[3]
+
     def features(self, zhat: torch.Tensor) -> torch.Tensor:
-        """``phi(zhat)``: ``(B, N, n) -> (B, N, l)``."""
-        s = (zhat - self.input_offset) / self.input_scale
-        return self.act(s @ self.V.T + self.b)
+        """``phi(zhat)``: ``(B, N, n) -> (B, N, l)``.
+
+        The last result is kept while ``zhat`` (same tensor, unchanged) and the buffers are, so the
+        law's vector-Jacobian product reuses the features its objective computed.
+        """
+        VT, bias = self._folded()
+        n = zhat.shape[-1]
+        if zhat.requires_grad and torch.is_grad_enabled():
+            return self.act(torch.addmm(bias, zhat.reshape(-1, n), VT)).reshape(*zhat.shape[:-1], -1)
+        key = (id(zhat), zhat._version, id(VT))
+        last = self.__dict__.get("_phi_cache")
+        if last is not None and last[0] == key and last[1] is zhat:
+            return last[2]
+        phi = self.act(torch.addmm(bias, zhat.reshape(-1, n), VT)).reshape(*zhat.shape[:-1], -1)
+        self.__dict__["_phi_cache"] = (key, zhat, phi)
+        return phi
 
     def forward(self, zhat: torch.Tensor) -> torch.Tensor:
-        return torch.einsum("bnl,bnlk->bnk", self.features(zhat), self.W)  # (B, N, n)
+        return torch.matmul(self.features(zhat).unsqueeze(-2), self.W).squeeze(-2)  # (B, N, n)
 
     def vjp(self, zhat: torch.Tensor, v: torch.Tensor) -> list[torch.Tensor]:
         phi = self.features(zhat.detach())  # (B, N, l)
@@ -177,7 +206,7 @@ class EnsembleMLP(Approximator):
         h = (zhat - self.input_offset) / self.input_scale  # (B, N, n)
         last = len(self.weights) - 1
         for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.einsum("bnoi,bni->bno", w, h) + b
+            h = torch.matmul(w, h.unsqueeze(-1)).squeeze(-1) + b  # (B, N, out)
             if k < last:
                 h = self.act(h)
         return h  # (B, N, n)

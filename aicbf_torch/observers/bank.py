@@ -93,8 +93,12 @@ class ObserverBank(nn.Module):
     # -- model -------------------------------------------------------------------------------
     def rates(self, zhat: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Observer vector field ``zhat'`` ``(B, N, n)`` for estimates ``zhat`` and outputs ``y (B, N, p)``."""
-        innovation = y - zhat @ self.C.T  # (B, N, p)
-        return zhat @ self.A.T + self.approximator(zhat) + innovation @ self.H.T
+        n, p = self.state_dim, self.output_dim
+        # A zhat + H (y - C zhat) = A_c zhat + H y, as two fused multiply-adds on (B N, .) rows
+        out = self.approximator(zhat).reshape(-1, n)  # (B N, n)
+        out = torch.addmm(out, zhat.reshape(-1, n), self.A_c.T)
+        out = torch.addmm(out, y.reshape(-1, p), self.H.T)
+        return out.reshape(zhat.shape)
 
     def output(self, zhat: torch.Tensor | None = None) -> torch.Tensor:
         """``yhat = C zhat`` ``(B, N, p)``."""

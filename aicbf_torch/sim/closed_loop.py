@@ -16,7 +16,7 @@ barrier evaluated on the true states with no margin (``h_true``).
 from __future__ import annotations
 
 import dataclasses
-import functools
+import inspect
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -181,9 +181,37 @@ def _joint_field(
     return local(x, u), external(z, t), bank.rates(zhat, z @ bank.C.T)
 
 
+class _FlatState:
+    """``(x (B, n), z (B, N, n), zhat (B, N, n))`` packed as one ``(B, n + 2 N n)`` tensor.
+
+    The integrator then combines stages with one operation per stage instead of one per part.
+    """
+
+    def __init__(self, x: torch.Tensor, z: torch.Tensor) -> None:
+        self.B, self.n = x.shape
+        self.N, self.nz = z.shape[1], z.shape[2]
+        self.a = self.n
+        self.b = self.n + self.N * self.nz
+
+    def pack(self, x: torch.Tensor, z: torch.Tensor, zhat: torch.Tensor) -> torch.Tensor:
+        B = self.B
+        return torch.cat([x.reshape(B, -1), z.reshape(B, -1), zhat.reshape(B, -1)], dim=1)
+
+    def unpack(self, flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        shape = (self.B, self.N, self.nz)
+        return flat[:, : self.a], flat[:, self.a : self.b].reshape(shape), flat[:, self.b :].reshape(shape)
+
+
 def barrier_values(barrier: Barrier, x: torch.Tensor, z: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:
     """``h`` of every pair: ``x (B, n)``, ``z (B, N, n)``, ``margin (B, N)`` -> ``(B, N)``."""
-    return torch.func.vmap(torch.func.vmap(barrier.h, in_dims=(None, 0, 0)))(x, z, margin)
+    return barrier.values(x, z, margin)
+
+
+def _accepts_k1(step_fn: Callable) -> bool:
+    try:
+        return "k1" in inspect.signature(step_fn).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 @torch.no_grad()
@@ -191,10 +219,15 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
     """Run ``sim`` for ``config.T`` seconds; see the module docstring for one step."""
     cfg = sim.config
     step_fn = INTEGRATORS.get(cfg.integrator)
+    reuse_k1 = _accepts_k1(step_fn)
     bank, controller, local, external = sim.bank, sim.controller, sim.local, sim.external
     C = bank.C
+    CT = C.T
     pos = list(local.position_indices)
+    contiguous = pos == list(range(pos[0], pos[0] + len(pos)))
+    pos_sel = slice(pos[0], pos[0] + len(pos)) if contiguous else pos
     x, z = sim.x0.clone(), sim.z0.clone()
+    flat = _FlatState(x, z)
     gamma = controller.config.gamma
     steps = cfg.steps
     controller.reset()
@@ -211,13 +244,15 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
     started = time.perf_counter()
     t = 0.0
     for k in iterator:
-        y = z @ C.T  # (B, N, p)
+        y = z @ CT  # (B, N, p)
         z_dot = external(z, t)
-        law_result, y_dot = observer_step(bank, sim.law, sim.derivative, y, z_dot @ C.T)
+        law_result, y_dot = observer_step(bank, sim.law, sim.derivative, y, z_dot @ CT)
+        zhat_dot = law_result.rates if law_result is not None and law_result.rates is not None else None
+        if zhat_dot is None:
+            zhat_dot = bank.rates(bank.zhat, y)  # (B, N, n)
         zhat = bank.zhat.clone()
-        zhat_dot = bank.rates(zhat, y)  # (B, N, n)
-        ytilde = y - zhat @ C.T  # (B, N, p)
-        ytilde_dot = (y_dot - zhat_dot @ C.T) if y_dot is not None else torch.zeros_like(ytilde)
+        ytilde = y - zhat @ CT  # (B, N, p)
+        ytilde_dot = (y_dot - zhat_dot @ CT) if y_dot is not None else torch.zeros_like(ytilde)
         if sim.drop_margin:
             result = controller.step(x, zhat, zhat_dot, torch.zeros_like(ytilde), torch.zeros_like(ytilde))
         else:
@@ -229,11 +264,12 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
             h_est = result.h
         else:
             h_est = barrier_values(sim.safety_barrier, x, zhat, margin)
-        distance = (x[:, None, pos] - z[..., pos]).norm(dim=-1)  # (B, N)
+        distance = (x[:, None, pos_sel] - z[..., pos_sel]).norm(dim=-1)  # (B, N)
         status = result.status_code.to(x.device)
         metrics.update(z=z, zhat=zhat, margin=margin, h_true=h_true, h_est=h_est, distance=distance,
                        status=status, pos=pos)
         if k % cfg.record_every == 0 or k == steps:
+            # every tensor here is fresh this step and never written to afterwards: no copies needed
             sample = dict(
                 t=torch.tensor(t, dtype=x.dtype),
                 x=x,
@@ -251,15 +287,25 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
                 objective=law_result.objective_before if law_result is not None else torch.zeros_like(margin),
             )
             for name in RECORDED:
-                rec[name].append(sample[name].detach().clone())
+                rec[name].append(sample[name].detach())
         if k % cfg.weight_snapshot_every == 0 or k == steps:
             weight_t.append(t)
-            flat = [p.detach().reshape(cfg.batch, cfg.n_agents, -1) for p in bank.approximator.parameters()]
-            weights.append(torch.cat(flat, dim=-1).clone())
+            flat_w = [p.detach().reshape(cfg.batch, cfg.n_agents, -1) for p in bank.approximator.parameters()]
+            weights.append(torch.cat(flat_w, dim=-1).clone())
         if k == steps:
             break
-        field = functools.partial(_joint_field, local, external, bank, u)
-        x, z, zhat_next = step_fn(field, t, (x, z, bank.zhat), cfg.dt)
+
+        def field(tt: float, state: tuple[torch.Tensor, ...], u: torch.Tensor = u) -> tuple[torch.Tensor, ...]:
+            xs, zs, zhs = flat.unpack(state[0])
+            return (flat.pack(*_joint_field(local, external, bank, u, tt, (xs, zs, zhs))),)
+
+        packed = flat.pack(x, z, bank.zhat)
+        if reuse_k1:  # the first stage is this step's own x', z', zhat'
+            k1 = (flat.pack(local(x, u), z_dot, zhat_dot),)
+            (packed,) = step_fn(field, t, (packed,), cfg.dt, k1=k1)
+        else:
+            (packed,) = step_fn(field, t, (packed,), cfg.dt)
+        x, z, zhat_next = flat.unpack(packed)
         bank.zhat.copy_(zhat_next)
         t = (k + 1) * cfg.dt
     wall = time.perf_counter() - started

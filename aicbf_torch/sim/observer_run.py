@@ -52,8 +52,11 @@ def observer_step(
     """
     bank.check_measurement(y)
     y_dot = derivative.update(y, y_dot_true) if derivative is not None else None
-    result = law.step(y=y, y_dot=y_dot) if law is not None else None
-    return result, y_dot
+    if law is None:
+        return None, y_dot
+    if type(law).step is ObserverLaw.step:  # y is checked above
+        return law.step(y=y, y_dot=y_dot, check=False), y_dot
+    return law.step(y=y, y_dot=y_dot), y_dot
 
 
 @torch.no_grad()

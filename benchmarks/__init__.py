@@ -1,0 +1,1 @@
+"""Reference implementations the toolkit is benchmarked against (see docs/performance.md)."""
