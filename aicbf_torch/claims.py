@@ -243,12 +243,17 @@ def evaluate(results: dict[str, SimulationResult]) -> list[dict]:
     return rows
 
 
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
 def markdown_table(rows: list[dict]) -> str:
     lines = ["| fig | claim | run | measured | verdict |", "|---|---|---|---|---|"]
     for row in rows:
         measured = "; ".join(f"{k} = {v}" for k, v in row["values"].items())
         verdict = "reproduced" if row["reproduced"] else f"**not reproduced**: {row['reason']}"
-        lines.append(f"| {row['fig']} | {row['claim']} | {'<br>'.join(row['scenarios'])} | {measured} | {verdict} |")
+        cells = (row["fig"], row["claim"], "<br>".join(row["scenarios"]), measured, verdict)
+        lines.append("| " + " | ".join(_cell(c) for c in cells) + " |")
     return "\n".join(lines) + "\n"
 
 
