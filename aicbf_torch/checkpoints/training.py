@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import warnings
 from pathlib import Path
 from typing import Any
 
-import torch
 from torch import nn
 
 from ..exceptions import ConfigError
@@ -95,9 +93,7 @@ def warm_start_bank(config: Any, checkpoint_path: str | os.PathLike, *, module: 
     scenario's own law settings apply during the run.
     """
     cfg = _scenario(config, overrides)
-    dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
-    observer_cfg = dataclasses.replace(cfg.observer, seed=cfg.seed)
-    bank = observer_cfg.build(cfg.batch, cfg.n_agents, dtype=dtype, device=cfg.device, module=module)
+    bank = cfg.build_observers(module=module)
     load_into(bank, checkpoint_path)
     return bank
 

@@ -8,8 +8,12 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+import torch
+from torch import nn
+
 from ..control.config import ControllerConfig
 from ..exceptions import ConfigError
+from ..observers.bank import ObserverBank
 from ..observers.config import LawConfig, ObserverConfig
 
 MODES = ("none", "cbf", "aicbf")
@@ -105,6 +109,19 @@ class ScenarioConfig:
     @property
     def steps(self) -> int:
         return int(round(self.T / self.dt))
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return {"float32": torch.float32, "float64": torch.float64}[self.dtype]
+
+    def build_observers(self, zhat0: torch.Tensor | None = None, module: nn.Module | None = None) -> ObserverBank:
+        """The scenario's observer bank (``batch`` x agents, its dtype and device, features seeded by ``seed``).
+
+        ``module``: a user network ``(..., n) -> (..., n)`` replacing ``observer.network``.
+        """
+        observer = dataclasses.replace(self.observer, seed=self.seed)
+        return observer.build(self.batch, self.n_agents, zhat0=zhat0, dtype=self.torch_dtype,
+                              device=self.device, module=module)
 
     def controller_config(self) -> ControllerConfig:
         """The controller settings with the barrier the mode selects."""

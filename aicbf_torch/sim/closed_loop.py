@@ -15,7 +15,6 @@ barrier evaluated on the true states with no margin (``h_true``).
 
 from __future__ import annotations
 
-import dataclasses
 import inspect
 import time
 from collections.abc import Callable
@@ -81,10 +80,6 @@ class SimulationResult:
         return self.summaries[0]
 
 
-def _dtype(name: str) -> torch.dtype:
-    return {"float32": torch.float32, "float64": torch.float64}[name]
-
-
 def build_simulation(
     config: ScenarioConfig,
     *,
@@ -101,7 +96,7 @@ def build_simulation(
         bank: a ready observer bank (e.g. loaded from a checkpoint) whose weights warm-start the
             run; its estimates are reset to the scenario's initial estimates.
     """
-    dtype, device = _dtype(config.dtype), torch.device(config.device)
+    dtype, device = config.torch_dtype, torch.device(config.device)
     B, N = config.batch, config.n_agents
     ext_cfg = config.external
     tensor = dict(dtype=dtype, device=device)
@@ -122,9 +117,8 @@ def build_simulation(
         maneuver_phase=ext_cfg.maneuver_phase,
     ).to(**tensor)
     zhat0 = z0 + torch.as_tensor(ext_cfg.estimate_offset, **tensor)
-    observer_cfg = dataclasses.replace(config.observer, seed=config.seed)
     if bank is None:
-        bank = observer_cfg.build(B, N, zhat0=zhat0, dtype=dtype, device=device, module=network)
+        bank = config.build_observers(zhat0=zhat0, module=network)
     else:
         bank = bank.to(**tensor)
         if (bank.batch, bank.n_agents) != (B, N):
