@@ -41,6 +41,9 @@ RUNS: dict[str, tuple[str, dict]] = {
     "fig11_none": ("fig11/full-output", {"mode": "none"}),
     "fig11_cbf": ("fig11/full-output", {"mode": "cbf"}),
     "fig11_aicbf": ("fig11/full-output", {"mode": "aicbf"}),
+    "fig11_positions_none": ("fig11", {"mode": "none"}),
+    "fig11_positions_cbf": ("fig11", {"mode": "cbf"}),
+    "fig11_positions_aicbf": ("fig11", {"mode": "aicbf"}),
 }
 
 
@@ -199,11 +202,11 @@ def fig10(r: dict[str, SimulationResult]) -> tuple[dict, bool, str]:
     return values, ok, reason
 
 
-def fig11(r: dict[str, SimulationResult]) -> tuple[dict, bool, str]:
-    got = {m: r[f"fig11_{m}"].summary["collisions"] for m in ("none", "cbf", "aicbf")}
+def fig11(r: dict[str, SimulationResult], prefix: str = "fig11_") -> tuple[dict, bool, str]:
+    got = {m: r[f"{prefix}{m}"].summary["collisions"] for m in ("none", "cbf", "aicbf")}
     values = {f"collisions_{m}": v for m, v in got.items()}
-    values["min_distance_aicbf"] = round(r["fig11_aicbf"].summary["min_true_distance"], 3)
-    values["margin_validity_aicbf"] = round(r["fig11_aicbf"].summary["margin_validity"], 3)
+    values["min_distance_aicbf"] = round(r[f"{prefix}aicbf"].summary["min_true_distance"], 3)
+    values["margin_validity_aicbf"] = round(r[f"{prefix}aicbf"].summary["margin_validity"], 3)
     expected = {"none": [0, 1], "cbf": [0], "aicbf": []}
     ok = got == expected
     reason = "" if ok else "pattern differs: " + "; ".join(
@@ -230,6 +233,9 @@ CLAIMS: list[Claim] = [
     Claim("10", "the relaxation delta rises exactly when safety overrides tracking", ("headline",), fig10),
     Claim("11", "no CBF collides with both UAVs, CBF with UAV-1, AI-CBF with none",
           ("fig11_none", "fig11_cbf", "fig11_aicbf"), fig11),
+    Claim("11", "same, positions measured only",
+          ("fig11_positions_none", "fig11_positions_cbf", "fig11_positions_aicbf"),
+          lambda r: fig11(r, prefix="fig11_positions_")),
 ]
 
 

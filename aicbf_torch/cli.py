@@ -1,4 +1,4 @@
-"""The ``aicbf`` command line: list, run, compare, train-observer."""
+"""The ``aicbf`` command line: list, run, compare, train-observer, claims, ablate, bench."""
 
 from __future__ import annotations
 
@@ -37,14 +37,18 @@ def _config(args: argparse.Namespace) -> ScenarioConfig:
     return get_scenario(args.scenario, **overrides)
 
 
-def _add_common(p: argparse.ArgumentParser) -> None:
+def _add_scenario(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario name (see `aicbf list`)")
-    p.add_argument("--out", type=Path, help="output folder (default runs/<scenario>[/<mode>])")
     p.add_argument("--T", type=float, help="duration [s]")
     p.add_argument("--dt", type=float, help="control step [s]")
     p.add_argument("--seed", type=int, help="seed of the random parts (features, random scenario, jitter)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a setting by dotted key, e.g. --set law.alpha=2 --set controller.r_min=0.4")
+
+
+def _add_common(p: argparse.ArgumentParser, default_out: str) -> None:
+    _add_scenario(p)
+    p.add_argument("--out", type=Path, help=f"output folder (default {default_out})")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-tensorboard", action="store_true", help="skip the TensorBoard events")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -128,14 +132,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("list", help="list the scenarios").set_defaults(func=cmd_list)
 
     run = sub.add_parser("run", help="run a scenario: summary.json, figures, TensorBoard events")
-    _add_common(run)
+    _add_common(run, "runs/<scenario>/<mode>")
     run.add_argument("--mode", choices=MODES, help="barrier mode (Fig. 11): none, cbf, aicbf")
     run.add_argument("--batch", type=int, help="run B copies of the scenario in one batched computation")
     run.add_argument("--observer-checkpoint", type=Path, help="warm-start the observers from this checkpoint")
     run.set_defaults(func=cmd_run)
 
     compare = sub.add_parser("compare", help="run the three modes and draw the Fig. 11 comparison")
-    _add_common(compare)
+    _add_common(compare, "runs/<scenario>/compare")
     compare.set_defaults(func=cmd_compare)
 
     claims = sub.add_parser("claims", help="measure the paper's claims on the shipped scenarios (table)")
@@ -150,13 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_bench_command(sub)
 
     train = sub.add_parser("train-observer", help="run a scenario and save its trained observers")
-    train.add_argument("scenario", help="scenario name (see `aicbf list`)")
+    _add_scenario(train)
     train.add_argument("--out", type=Path, required=True, help="checkpoint file (.safetensors)")
-    train.add_argument("--T", type=float)
-    train.add_argument("--dt", type=float)
-    train.add_argument("--seed", type=int)
-    train.add_argument("--set", action="append", metavar="KEY=VALUE")
-    train.add_argument("--quiet", action="store_true")
+    train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.set_defaults(func=cmd_train_observer)
     return parser
 

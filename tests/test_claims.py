@@ -108,6 +108,16 @@ def test_fig11_modes(runs):
     assert not ok
 
 
+def test_fig11_modes_positions_only(runs):
+    """Not reproduced: with positions measured, CBF avoids both and AI-CBF grazes UAV-2."""
+    values, ok, _ = claims.fig11(runs, prefix="fig11_positions_")
+    assert values["collisions_none"] == [0, 1]
+    assert values["collisions_cbf"] == []
+    assert values["collisions_aicbf"] == [1]
+    assert values["min_distance_aicbf"] > 0.4  # within 0.1 m of the safety radius
+    assert not ok
+
+
 def test_table_lists_every_claim(runs):
     rows = claims.evaluate(runs)
     table = claims.markdown_table(rows)

@@ -205,6 +205,8 @@ def _positions(record: SimulationRecord, scenario: int) -> tuple[np.ndarray, np.
 def _suptitle(fig: Figure, title: str, record: SimulationRecord) -> None:
     meta = record.meta or {}
     parts = [str(meta[k]) for k in ("scenario", "mode") if meta.get(k) is not None]
+    if meta.get("barrier") not in (None, meta.get("mode")):
+        parts.append(f"barrier {meta['barrier']}")
     fig.suptitle(f"{title} ({', '.join(parts)})" if parts else title)
 
 
@@ -397,7 +399,7 @@ def fig9_barriers(record: SimulationRecord, scenario: int = 0, caption: str | No
         finite = h[np.isfinite(h)]
         low = f"min {finite.min():.3g}" if finite.size else "no finite value"
         ax.set_title(f"{label}: {low}", fontsize=9)
-        ax.set_ylabel("h_i [m] (state-norm units)")
+        ax.set_ylabel("h_i")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="best")
     axes[-1].set_xlabel("t [s]")
@@ -416,7 +418,13 @@ def fig10_delta(record: SimulationRecord, scenario: int = 0, caption: str | None
     ax.plot(t, delta, color="tab:blue", lw=1.5, label="delta")
     ax.axhline(0.0, color="black", lw=0.8)
     ax.set_xlabel("t [s]")
-    ax.set_ylabel("delta [-]")
+    finite = np.abs(delta[np.isfinite(delta)])
+    positive = finite[finite > 0]
+    if positive.size and finite.max() > 100 * np.median(positive):
+        ax.set_yscale("symlog", linthresh=max(float(np.median(positive)), 1e-6))
+        ax.set_ylabel("delta [-] (symmetric log scale)")
+    else:
+        ax.set_ylabel("delta [-]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     _suptitle(fig, "CLF relaxation", record)

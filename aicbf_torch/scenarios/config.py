@@ -159,8 +159,21 @@ class ScenarioConfig:
             if not dataclasses.is_dataclass(target) or leaf not in _field_names(target):
                 valid = ", ".join(sorted(_field_names(target))) if dataclasses.is_dataclass(target) else ""
                 raise ConfigError(f"unknown setting {key!r}; valid keys here: {valid}")
+            _check_kind(key, getattr(target, leaf), value)
             setattr(target, leaf, value)
         return _revalidate(cfg)
+
+
+def _check_kind(key: str, current: Any, value: Any) -> None:
+    """Refuse a value of another kind than the setting's (a string for a number, a number for a flag)."""
+    if isinstance(current, bool) or isinstance(value, bool):
+        if isinstance(current, bool) != isinstance(value, bool) and current is not None:
+            raise ConfigError(f"setting {key!r} takes true or false, got {value!r}")
+        return
+    if isinstance(current, (int, float)) and not isinstance(value, (int, float)):
+        raise ConfigError(f"setting {key!r} takes a number (it is {current!r}), got {value!r}")
+    if isinstance(current, str) and not isinstance(value, str):
+        raise ConfigError(f"setting {key!r} takes a name (it is {current!r}), got {value!r}")
 
 
 def _field_names(obj: Any) -> set[str]:

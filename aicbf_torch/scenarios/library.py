@@ -12,7 +12,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..control.config import ControllerConfig
-from ..exceptions import ConfigError
+from ..exceptions import ConfigError, UnknownNameError
 from ..observers.config import FULL_STATE_C, POSITIONS_C, LawConfig, ObserverConfig
 from ..registry import Registry
 from .config import ExternalConfig, ScenarioConfig
@@ -143,6 +143,11 @@ def get_scenario(name: str, **overrides: object) -> ScenarioConfig:
         if suffix not in ("", "full-output"):
             raise ConfigError(f"unknown output case {suffix!r}; use 'full-output' or nothing")
         cfg = random_scenario(int(base[7:]), full_output=suffix == "full-output")
-    else:
+    elif name in SCENARIOS:
         cfg = SCENARIOS.get(name)()
+    else:
+        raise UnknownNameError(
+            f"unknown scenario {name!r}; valid scenarios: {', '.join(SCENARIOS.names())}, "
+            "and random-N[/full-output] for N random external UAVs"
+        )
     return cfg.with_overrides(dict(overrides)) if overrides else cfg

@@ -16,20 +16,20 @@ from .results import rows_to_csv, write_text_atomic
 from .spec import Sweep
 
 SUMMARY_METRICS: tuple[tuple[str, str], ...] = (
-    ("est_error", "est. error RMS"),
+    ("est_error", "est. error RMS (converge_on)"),
     ("time_to_converge", "time to converge [s]"),
     ("collisions", "collisions"),
     ("min_true_h", "min true h"),
     ("goal_error", "goal error"),
-    ("wall_time_s", "wall time [s]"),
+    ("sim_wall_time_s", "simulation time [s]"),
 )
 """The summary's columns: ``(key, header)``; ``est_error`` is the error ``converge_on`` selects."""
 
 
 def metric_value(row: Mapping[str, Any], key: str, converge_on: str = "position") -> float | None:
     """The number a summary column shows for ``row`` (``None``: missing, failed or not converged)."""
-    if key == "wall_time_s":
-        value = (row.get("timing") or {}).get("wall_time_s")
+    if key in ("wall_time_s", "sim_wall_time_s"):
+        value = (row.get("timing") or {}).get(key)
     else:
         metrics = row.get("metrics") or {}
         if key == "est_error":

@@ -182,17 +182,23 @@ METRIC_COLUMNS = (
 
 
 def rows_to_csv(rows: Sequence[Mapping[str, Any]], param_names: Sequence[str]) -> str:
-    """CSV text: ``run_id, index, status, <params>, <metrics>, wall_time_s, error``, one line per row."""
+    """CSV text: ``run_id, index, status, <params>, <metrics>, wall_time_s, sim_wall_time_s, error``.
+
+    ``wall_time_s`` is the whole run in its worker (process start-up included), ``sim_wall_time_s``
+    the simulation alone.
+    """
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(["run_id", "index", "status", *param_names, *METRIC_COLUMNS, "wall_time_s", "error"])
+    writer.writerow(["run_id", "index", "status", *param_names, *METRIC_COLUMNS, "wall_time_s", "sim_wall_time_s",
+                     "error"])
     for row in rows:
         params, metrics = row.get("params", {}), row.get("metrics") or {}
         writer.writerow(
             [row["run_id"], row.get("index"), row.get("status")]
             + [_cell(params.get(p)) for p in param_names]
             + [_cell(metrics.get(m)) for m in METRIC_COLUMNS]
-            + [_cell((row.get("timing") or {}).get("wall_time_s")), row.get("error") or ""]
+            + [_cell((row.get("timing") or {}).get(k)) for k in ("wall_time_s", "sim_wall_time_s")]
+            + [row.get("error") or ""]
         )
     return buf.getvalue()
 
