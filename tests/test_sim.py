@@ -87,3 +87,16 @@ def test_bad_settings_are_refused_with_the_key_named():
     with pytest.raises(AicbfError, match="valid scenarios"):
         get_scenario("papr")
     assert main(["run", "paper", "--set", "controller.solver=nosuch", "--quiet"]) == 2
+
+
+def test_barrier_the_input_cannot_act_on_is_refused():
+    def circle(x, zhat, margin):
+        d = x[:2] - zhat[:2]
+        return torch.sqrt(d @ d + 1e-12) - margin - 0.5
+
+    with pytest.raises(ConfigError, match="relative_degree=2"):
+        simulate(get_scenario("fig11/full-output", T=0.05), barrier=circle)
+    from aicbf_torch import FunctionBarrier
+
+    result = simulate(get_scenario("fig11/full-output", T=0.05), barrier=FunctionBarrier(circle, relative_degree=2))
+    assert result.summary["cbf_relaxed_steps"] == 0

@@ -120,6 +120,34 @@ class SafetyController:
         )
         self.counters = ControllerCounters()
         self._warned: set[QPStatus] = set()
+        self._check_input_acts_on_barrier()
+
+    def _check_input_acts_on_barrier(self, probes: int = 16) -> None:
+        """Refuse a relative-degree-1 barrier whose input term ``L_g h`` is zero at random states.
+
+        Such a barrier (e.g. a position barrier on a model whose inputs are accelerations) gives
+        rows the input cannot meet: every step would be relaxed and the barrier ignored.
+        """
+        barrier = self.barrier
+        if not barrier.produces_rows or barrier.relative_degree != 1:
+            return
+        n = self.dynamics.state_dim
+        gen = torch.Generator().manual_seed(0)
+        x = torch.randn(probes, n, generator=gen, dtype=torch.float64) * 3.0
+        zhat = torch.randn(probes, 1, n, generator=gen, dtype=torch.float64) * 3.0
+        margin = torch.zeros(probes, 1, dtype=torch.float64)
+        try:
+            f, g = self.dynamics.f(x), self.dynamics.g(x)
+            rows = barrier_rows(barrier, x, f, g, zhat, torch.zeros_like(zhat), margin, None, self.class_k,
+                                validate=False)
+        except (RuntimeError, TypeError, ValueError):
+            return
+        if bool((rows.Lg_h.abs() < 1e-12).all()):
+            raise ConfigError(
+                f"the input does not act on barrier {barrier!r}: L_g h = 0 at {probes} random states, so its "
+                "rows can never be met. The barrier has relative degree 2 or more for this model (e.g. a "
+                "position barrier when the inputs are accelerations): use FunctionBarrier(fn, relative_degree=2)"
+            )
 
     def reset(self) -> None:
         """Zero the counters and forget the last safe inputs (start of a new run)."""
