@@ -247,3 +247,10 @@ def test_nan_or_inf_measurement_raises(bad):
         law.step(y=y, y_dot=torch.zeros_like(y))
     with pytest.raises(AicbfError, match=r"expected \(B, N, p\)"):
         law.step(y=torch.zeros(2, 3, 2, dtype=torch.float64), y_dot=None)
+
+
+def test_measurement_of_another_dtype_is_refused():
+    bank = good_cfg().build(1, 2)
+    law = PaperLaw(bank, alpha=1.0, dt=DT)
+    with pytest.raises(AicbfError, match="float32.*float64"):
+        law.step(y=torch.zeros(1, 2, 4, dtype=torch.float32), y_dot=None)

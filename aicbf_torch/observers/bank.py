@@ -118,6 +118,11 @@ class ObserverBank(nn.Module):
         expected = (self.batch, self.n_agents, self.output_dim)
         if tuple(y.shape) != expected:
             raise ShapeError(f"measurement y has shape {tuple(y.shape)}, expected (B, N, p) = {expected}")
+        if y.dtype != self.zhat.dtype or y.device != self.zhat.device:
+            raise ShapeError(
+                f"measurement y is {y.dtype} on {y.device} but the observer bank is {self.zhat.dtype} on "
+                f"{self.zhat.device}; convert y with y.to(bank.zhat) or build the bank with that dtype/device"
+            )
         self.check_finite("measurement y", y)
 
     @staticmethod
