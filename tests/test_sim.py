@@ -100,3 +100,14 @@ def test_barrier_the_input_cannot_act_on_is_refused():
 
     result = simulate(get_scenario("fig11/full-output", T=0.05), barrier=FunctionBarrier(circle, relative_degree=2))
     assert result.summary["cbf_relaxed_steps"] == 0
+
+
+def test_barrier_declared_of_the_wrong_high_degree_is_refused():
+    from aicbf_torch import FunctionBarrier
+    from aicbf_torch.barriers.norms import safe_norm
+
+    def full_state(x, zhat, margin):
+        return safe_norm(x - zhat) - margin - 0.5
+
+    with pytest.raises(ConfigError, match="relative_degree=1"):
+        simulate(get_scenario("fig11/full-output", T=0.05), barrier=FunctionBarrier(full_state, relative_degree=2))

@@ -59,7 +59,9 @@ class SafetyController:
         nominal: the nominal controller, holding the destination.
         config: settings (default :class:`ControllerConfig`).
         barrier: overrides ``config.barrier``: a :class:`Barrier` or a one-pair function
-            ``h(x: (n,), zhat: (n,), margin: ()) -> ()``.
+            ``h(x: (n,), zhat: (n,), margin: ()) -> ()`` (wrapped with relative degree 1). A user
+            :class:`FunctionBarrier` of relative degree 2 keeps its own ``alpha1`` (default linear,
+            gain 1); ``config.hocbf_class_k`` and ``hocbf_gain`` apply to the shipped barriers.
         clf: overrides ``config.clf``.
     """
 
@@ -123,30 +125,49 @@ class SafetyController:
         self._check_input_acts_on_barrier()
 
     def _check_input_acts_on_barrier(self, probes: int = 16) -> None:
-        """Refuse a relative-degree-1 barrier whose input term ``L_g h`` is zero at random states.
+        """Refuse a barrier whose declared relative degree contradicts ``L_g h`` at random states.
 
-        Such a barrier (e.g. a position barrier on a model whose inputs are accelerations) gives
-        rows the input cannot meet: every step would be relaxed and the barrier ignored.
+        Relative degree 1 with ``L_g h = 0`` everywhere (e.g. a position barrier on a model whose
+        inputs are accelerations) gives rows the input cannot meet; relative degree 2 with
+        ``L_g h != 0`` would drop the input's first-order effect from the high-order row.
         """
         barrier = self.barrier
-        if not barrier.produces_rows or barrier.relative_degree != 1:
+        if not barrier.produces_rows:
             return
         n = self.dynamics.state_dim
+        like = next(iter(self.nominal.buffers()), torch.zeros((), dtype=torch.float64))
+        opts = dict(dtype=like.dtype, device=like.device)
         gen = torch.Generator().manual_seed(0)
-        x = torch.randn(probes, n, generator=gen, dtype=torch.float64) * 3.0
-        zhat = torch.randn(probes, 1, n, generator=gen, dtype=torch.float64) * 3.0
-        margin = torch.zeros(probes, 1, dtype=torch.float64)
+        x = (torch.randn(probes, n, generator=gen, dtype=torch.float64) * 3.0).to(**opts)
+        zhat = (torch.randn(probes, 1, n, generator=gen, dtype=torch.float64) * 3.0).to(**opts)
+        margin = torch.zeros(probes, 1, **opts)
         try:
-            f, g = self.dynamics.f(x), self.dynamics.g(x)
-            rows = barrier_rows(barrier, x, f, g, zhat, torch.zeros_like(zhat), margin, None, self.class_k,
-                                validate=False)
-        except (RuntimeError, TypeError, ValueError):
+            g = self.dynamics.g(x)  # (B, n, m)
+            with torch.enable_grad():
+                grad_x = torch.func.vmap(torch.func.vmap(torch.func.grad(barrier.h), in_dims=(None, 0, 0)))(
+                    x, zhat, margin
+                )  # (B, 1, n)
+        except (RuntimeError, TypeError, ValueError) as exc:
+            warnings.warn(
+                f"could not check the relative degree of barrier {barrier!r} at random states ({exc}); "
+                "make sure L_g h is nonzero for relative degree 1 and zero for relative degree 2",
+                stacklevel=3,
+            )
             return
-        if bool((rows.Lg_h.abs() < 1e-12).all()):
+        lg = torch.einsum("bkn,bnm->bkm", grad_x, g)  # (B, 1, m)
+        scale = grad_x.abs().amax().clamp_min(1.0)
+        acts = bool((lg.abs() > 1e-9 * scale).any())
+        if barrier.relative_degree == 1 and not acts:
             raise ConfigError(
                 f"the input does not act on barrier {barrier!r}: L_g h = 0 at {probes} random states, so its "
                 "rows can never be met. The barrier has relative degree 2 or more for this model (e.g. a "
                 "position barrier when the inputs are accelerations): use FunctionBarrier(fn, relative_degree=2)"
+            )
+        if barrier.relative_degree == 2 and acts:
+            raise ConfigError(
+                f"barrier {barrier!r} is declared of relative degree 2, but the input acts on it directly "
+                "(L_g h != 0 at random states, e.g. a norm over positions and velocities when the inputs are "
+                "accelerations): use relative_degree=1"
             )
 
     def reset(self) -> None:
