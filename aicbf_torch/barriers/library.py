@@ -231,7 +231,7 @@ class PositionHOCBF(Barrier):
                 f"do not fit a state of dimension {n}"
             )
         out = torch.zeros_like(zhat_dot)  # (B, N, n)
-        out[..., list(self.position_indices)] = zhat_dot[..., list(self.velocity_indices)]
+        out[..., _indexer(self.position_indices)] = zhat_dot[..., _indexer(self.velocity_indices)]
         return out
 
     @classmethod
@@ -254,6 +254,14 @@ class PositionHOCBF(Barrier):
 
     def __repr__(self) -> str:
         return f"PositionHOCBF(r_min={self.r_min}, alpha1={self.alpha1!r})"
+
+
+def _indexer(indices: tuple[int, ...]) -> slice | list[int]:
+    """``indices`` as a slice when they are contiguous and increasing (a view, no gather), else a list."""
+    first = indices[0]
+    if list(indices) == list(range(first, first + len(indices))):
+        return slice(first, first + len(indices))
+    return list(indices)
 
 
 def make_barrier(

@@ -270,10 +270,10 @@ class CbfClfQP:
                 x = sol.x
         except Exception:  # a backend crash counts as a failed solve; the policy handles it
             return None
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             return None
         sol_x = x
-        if h.size and np.max(G @ sol_x - h) > self.feasibility_tol * (1.0 + np.max(np.abs(h))):
+        if h.size and (G @ sol_x - h).max() > self.feasibility_tol * (1.0 + np.abs(h).max()):
             return None
         return sol_x
 
@@ -387,7 +387,7 @@ class CbfClfQP:
             delta[failed] = np.maximum(np.einsum("bm,bm->b", lgv[failed], u[failed]) + cld[failed], 0.0)
 
         z = np.concatenate([u, delta[:, None]], axis=1)  # (B, m + 1)
-        resid = hv - np.einsum("brk,bk->br", G, z)  # (B, R) >= 0 when met
+        resid = hv - np.matmul(G, z[:, :, None])[:, :, 0]  # (B, R) >= 0 when met
         resid[:, :N] += slack
         tight = resid <= self.active_tol * (1.0 + np.abs(hv))
         lo_hit = u <= self._lo_touch  # (B, m)

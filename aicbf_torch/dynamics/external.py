@@ -70,7 +70,8 @@ class ExternalUAVs(AutonomousDynamics):
         ``d @ M[i] = -kp_i d + swirl_i J d`` (``J d = [-d_y, d_x]``), so the linear part of the
         acceleration is one batched product.
         """
-        bufs = (self.kp, self.kv, self.drag, self.swirl, self.maneuver_amp)
+        buffers = self._buffers
+        bufs = tuple(buffers[name] for name in ("kp", "kv", "drag", "swirl", "maneuver_amp"))
         key = tuple((id(t), t._version) for t in bufs)
         cache = self.__dict__.get("_coef_cache")
         if cache is None or cache[0] != key:
@@ -86,7 +87,7 @@ class ExternalUAVs(AutonomousDynamics):
         time_varying, M, kv, drag = self._coefficients()
         p, v = z[..., :2], z[..., 2:]
         d = p - self.goals  # (B, N, 2)
-        speed = v.norm(dim=-1, keepdim=True)  # (B, N, 1)
+        speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)  # (B, N, 1)
         # -kp d + swirl J d - (kv + drag |v|) v
         acc = torch.addcmul(torch.matmul(d.unsqueeze(-2), M).squeeze(-2), v, torch.addcmul(kv, drag, speed), value=-1.0)
         if time_varying:

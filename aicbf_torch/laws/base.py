@@ -6,6 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+import torch.optim.optimizer as _torch_optimizer
 
 from ..exceptions import ConfigError, ShapeError
 from ..observers.bank import ObserverBank
@@ -132,6 +133,26 @@ class ObserverLaw(torch.optim.Optimizer):
             J, dJ_dN = self.evaluate(y, y_dot)
         return LawStepResult(J0, J, iterations, rates=self._rates)
 
+    def checked_step(self, y: torch.Tensor, y_dot: torch.Tensor | None) -> LawStepResult:
+        """``step(y=y, y_dot=y_dot)`` for a ``y`` the caller has already checked (the simulators' call).
+
+        The shipped :meth:`step` then skips its check of ``y`` and, while no optimizer step hook is
+        registered, ``torch.optim.Optimizer.step``'s hook and profiling wrapper; an overridden
+        ``step`` is called as is.
+        """
+        step = type(self).step
+        if getattr(step, "__wrapped__", step) is not _SHIPPED_STEP:
+            return self.step(y=y, y_dot=y_dot)
+        if (
+            self._optimizer_step_pre_hooks
+            or self._optimizer_step_post_hooks
+            or getattr(_torch_optimizer, "_global_optimizer_pre_hooks", None)
+            or getattr(_torch_optimizer, "_global_optimizer_post_hooks", None)
+            or torch.is_grad_enabled()
+        ):
+            return self.step(y=y, y_dot=y_dot, check=False)
+        return _RAW_STEP(self, y=y, y_dot=y_dot, check=False)
+
     def _step_closure(self, closure: Callable[[], torch.Tensor], rate: float, group: dict) -> LawStepResult:
         params = group["params"]
         J0 = J = None
@@ -160,3 +181,7 @@ class ObserverLaw(torch.optim.Optimizer):
         for p, g in zip(params, grads, strict=True):
             m = mask.reshape(*mask.shape, *([1] * (p.ndim - 2))).to(p.dtype)
             p.addcmul_(m, g, value=-rate)
+
+
+_SHIPPED_STEP = ObserverLaw.step  # the no_grad-decorated step, before Optimizer wraps a subclass's step
+_RAW_STEP = _SHIPPED_STEP.__wrapped__

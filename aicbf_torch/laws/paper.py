@@ -21,8 +21,15 @@ class PaperLaw(ObserverLaw):
         CT, MT, neg_C = self._matrices()
         rates = bank.rates(zhat, y)  # (B, N, n)
         self._rates = rates
-        # e = (y' - C zhat') - M (y - C zhat)
-        e = (y_dot - rates @ CT) - (y - zhat @ CT) @ MT  # (B, N, p)
+        # e = (y' - C zhat') - M (y - C zhat); M (y - C zhat) is kept while y and zhat are unchanged
+        key = (id(y), y._version, id(zhat), zhat._version, id(MT))
+        last = self.__dict__.get("_innovation_cache")
+        if last is not None and last[0] == key and last[1] is y and last[2] is zhat:
+            innovation = last[3]
+        else:
+            innovation = (y - zhat @ CT) @ MT  # (B, N, p)
+            self.__dict__["_innovation_cache"] = (key, y, zhat, innovation)
+        e = (y_dot - rates @ CT) - innovation  # (B, N, p)
         return 0.5 * (e * e).sum(-1), e @ neg_C  # (B, N), (B, N, n)
 
     def _matrices(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

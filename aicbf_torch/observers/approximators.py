@@ -112,7 +112,8 @@ class LinearInW(Approximator):
 
         Recomputed whenever one of the four buffers is replaced or changed in place.
         """
-        bufs = (self.V, self.b, self.input_offset, self.input_scale)
+        buffers = self._buffers
+        bufs = (buffers["V"], buffers["b"], buffers["input_offset"], buffers["input_scale"])
         key = tuple((id(t), t._version) for t in bufs)
         cache = self.__dict__.get("_folded_cache")
         if cache is None or cache[0] != key:
@@ -144,8 +145,12 @@ class LinearInW(Approximator):
     def forward(self, zhat: torch.Tensor) -> torch.Tensor:
         return torch.matmul(self.features(zhat).unsqueeze(-2), self.W).squeeze(-2)  # (B, N, n)
 
+    def weight_norms(self) -> torch.Tensor:
+        """Frobenius norm of each agent's ``W``, ``(B, N)``."""
+        return self.W.detach().reshape(self.batch, self.n_agents, -1).square().sum(-1).sqrt()
+
     def vjp(self, zhat: torch.Tensor, v: torch.Tensor) -> list[torch.Tensor]:
-        phi = self.features(zhat.detach())  # (B, N, l)
+        phi = self.features(zhat.detach() if zhat.requires_grad else zhat)  # (B, N, l); the same tensor hits the cache
         return [phi[..., :, None] * v[..., None, :]]  # (B, N, l, n)
 
     def architecture(self) -> dict:

@@ -30,10 +30,11 @@ from ..control.controller import SafetyController
 from ..control.nominal import PDNominal
 from ..control.qp import QPStatus
 from ..dynamics.external import ExternalUAVs
-from ..dynamics.local import LOCAL_MODELS
+from ..dynamics.local import LOCAL_MODELS, PlanarUAV
 from ..exceptions import ShapeError
 from ..laws.base import ObserverLaw
 from ..laws.derivatives import OutputDerivative
+from ..observers.approximators import LinearInW
 from ..observers.bank import ObserverBank
 from ..scenarios.config import MODES, ScenarioConfig
 from .integrators import INTEGRATORS
@@ -196,6 +197,116 @@ class _FlatState:
         return flat[:, : self.a], flat[:, self.a : self.b].reshape(shape), flat[:, self.b :].reshape(shape)
 
 
+class _FusedField:
+    """The joint field on the flat state for a planar-UAV local agent, :class:`ExternalUAVs` and a
+    linear-in-W observer bank: one ``addmm`` for every linear term plus the drag and network terms.
+
+    ``flat' = flat L^T + c(u) + [0, -drag_i |v_i| v_i + a_i(t), W_i^T phi(zhat_i)]`` with ``L``
+    ``(D, D)`` holding ``[v, -drag v]`` of the local agent, ``[v_i, -kp_i d_i + swirl_i J d_i -
+    kv_i v_i]`` of each external agent (goal part in ``c``) and ``A_c zhat_i + H C z_i`` of each
+    observer; ``c`` holds ``u`` and ``-goal_i M_i``. Equal to :func:`_joint_field` up to round-off.
+    """
+
+    def __init__(self, local: PlanarUAV, external: ExternalUAVs, bank: ObserverBank, flat: _FlatState) -> None:
+        B, N, n, a, b = flat.B, flat.N, flat.nz, flat.a, flat.b
+        approx: LinearInW = bank.approximator
+        opts = dict(dtype=bank.A_c.dtype, device=bank.A_c.device)
+        time_varying, M, kv, drag = external._coefficients()  # (N, 2, 2), (N, 1), (N, 1)
+        D = b + N * n
+        L = torch.zeros(D, D, **opts)
+        eye2 = torch.eye(2, **opts)
+        L[0:2, 2:4] = eye2
+        L[2:4, 2:4] = -local.drag * eye2
+        HC = bank.H @ bank.C  # (n, n)
+        for i in range(N):
+            zi, hi = a + i * n, b + i * n
+            L[zi : zi + 2, zi + 2 : zi + 4] = eye2
+            L[zi + 2 : zi + 4, zi : zi + 2] = M[i].T
+            L[zi + 2 : zi + 4, zi + 2 : zi + 4] = -kv[i] * eye2
+            L[hi : hi + n, hi : hi + n] = bank.A_c
+            L[hi : hi + n, zi : zi + n] = HC
+        self.LT = L.T.contiguous()  # (D, D)
+        c = torch.zeros(B, D, **opts)
+        goal_acc = -torch.matmul(external.goals.unsqueeze(-2), M).squeeze(-2)  # (N, 2) or (B, N, 2)
+        c[:, a:b].view(B, N, n)[..., 2:] = goal_acc.expand(B, N, 2)
+        self.c = c  # (B, D)
+        self.B, self.N, self.n, self.a, self.b = B, N, n, a, b
+        self.drag = drag if bool((drag != 0).any()) else None  # (N, 1)
+        self.time_varying = time_varying
+        self.freq, self.phase = external.maneuver_freq, external.maneuver_phase  # (N,)
+        self.amp = external.maneuver_amp[:, None]  # (N, 1)
+        self.VT, self.bias = approx._folded()  # (n, l), (l,)
+        self.act = approx.act
+        self.W = approx.W.detach().view(B * N, approx.width, n)  # (B N, l, n), shares the weights' storage
+        self.cu = c
+        self.local_drag = local.drag
+
+    @staticmethod
+    def applies(local: nn.Module, external: nn.Module, bank: ObserverBank, flat: _FlatState) -> bool:
+        """Whether every part is the shipped class (no overridden field) with 4-dim states, and ``L`` is small.
+
+        ``L`` is dense, ``(D, D)`` with ``D = 4 + 8 N``: its product costs ``B D^2``, which beats the
+        separate per-agent ops up to ``N = 16`` at any batch and at ``B = 1`` for any ``N`` measured
+        (64); at ``N = 64, B = 64`` it was 10% slower.
+        """
+        approx = bank.approximator
+        return (
+            (flat.N * flat.nz <= 64 or flat.B == 1)
+            and isinstance(local, PlanarUAV)
+            and type(local).forward is PlanarUAV.forward
+            and local.state_dim == 4
+            and local.input_dim == 2
+            and type(external) is ExternalUAVs
+            and type(bank).rates is ObserverBank.rates
+            and isinstance(approx, LinearInW)
+            and type(approx).forward is LinearInW.forward
+            and type(approx).features is LinearInW.features
+            and approx.W.is_contiguous()
+            and bank.state_dim == 4
+        )
+
+    def first_stage(
+        self, x: torch.Tensor, u: torch.Tensor, z_dot: torch.Tensor, zhat_dot: torch.Tensor
+    ) -> torch.Tensor:
+        """The packed ``(x', z', zhat')`` ``(B, D)`` from this step's ``z'`` and ``zhat'``.
+
+        ``x'`` by ``PlanarUAV.forward``'s formula ``[v, u - drag v]``.
+        """
+        v = x[:, 2:4]
+        B = self.B
+        x_dot = [v, torch.add(u, v, alpha=-self.local_drag)]
+        return torch.cat([*x_dot, z_dot.reshape(B, -1), zhat_dot.reshape(B, -1)], dim=1)
+
+    def hold(self, u: torch.Tensor) -> None:
+        """Hold ``u (B, 2)`` for the coming field evaluations."""
+        cu = self.c.clone()
+        cu[:, 2:4] += u
+        self.cu = cu
+
+    def __call__(self, t: float, state: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+        s = state[0]  # (B, D)
+        B, N, n, a, b = self.B, self.N, self.n, self.a, self.b
+        D = b + N * n
+        out = torch.addmm(self.cu, s, self.LT)  # (B, D), contiguous
+        # the external agents' velocities / accelerations and the estimates as strided views
+        acc = out.as_strided((B, N, 2), (D, n, 1), a + 2)  # (B, N, 2)
+        plain = s.is_contiguous() and s.storage_offset() == 0
+        if self.drag is not None:
+            v = s.as_strided((B, N, 2), (D, n, 1), a + 2) if plain else s[:, a:b].view(B, N, n)[..., 2:]
+            acc.addcmul_(v, torch.linalg.vector_norm(v, dim=-1, keepdim=True).mul_(self.drag), value=-1.0)
+        if self.time_varying:
+            angle = torch.add(self.phase, self.freq, alpha=t)  # (N,)
+            acc.addcmul_(self.amp, torch.stack([angle.sin(), angle.cos()], dim=-1))
+        zh = s.as_strided((N, n), (n, 1), b) if plain and B == 1 else s[:, b:].reshape(B * N, n)  # (B N, n)
+        phi = self.act(torch.addmm(self.bias, zh, self.VT))  # (B N, l)
+        net = torch.bmm(phi.unsqueeze(1), self.W)  # (B N, 1, n)
+        if B == 1:
+            out.as_strided((N, 1, n), (n, n, 1), b).add_(net)
+        else:
+            out[:, b:].add_(net.view(B, N * n))
+        return (out,)
+
+
 def barrier_values(barrier: Barrier, x: torch.Tensor, z: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:
     """``h`` of every pair: ``x (B, n)``, ``z (B, N, n)``, ``margin (B, N)`` -> ``(B, N)``."""
     return barrier.values(x, z, margin)
@@ -222,12 +333,15 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
     pos_sel = slice(pos[0], pos[0] + len(pos)) if contiguous else pos
     x, z = sim.x0.clone(), sim.z0.clone()
     flat = _FlatState(x, z)
+    fused = _FusedField(local, external, bank, flat) if _FusedField.applies(local, external, bank, flat) else None
     gamma = controller.config.gamma
     steps = cfg.steps
     controller.reset()
     sim.derivative.reset()
     metrics = RunningMetrics(cfg.batch, cfg.n_agents, like=x)
-    rec: dict[str, list[torch.Tensor]] = {k: [] for k in RECORDED}
+    no_margin = x.new_zeros(cfg.batch, cfg.n_agents)  # (B, N), read only
+    rec: dict[str, list[torch.Tensor]] = {k: [] for k in RECORDED_TENSORS}
+    rec_t: list[float] = []
     weight_t: list[float] = []
     weights: list[torch.Tensor] = []
     iterator = range(steps + 1)
@@ -253,19 +367,18 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
             result = controller.step(x, zhat, zhat_dot, ytilde, ytilde_dot)
         u = result.u
         margin = estimation_margin(ytilde, gamma)  # (B, N)
-        h_true = barrier_values(sim.safety_barrier, x, z, torch.zeros_like(margin))
+        h_true = barrier_values(sim.safety_barrier, x, z, no_margin)
         if controller.barrier.produces_rows and result.h is not None:
             h_est = result.h
         else:
             h_est = barrier_values(sim.safety_barrier, x, zhat, margin)
-        distance = (x[:, None, pos_sel] - z[..., pos_sel]).norm(dim=-1)  # (B, N)
+        distance = torch.linalg.vector_norm(x[:, None, pos_sel] - z[..., pos_sel], dim=-1)  # (B, N)
         status = result.status_code.to(x.device)
         metrics.update(z=z, zhat=zhat, margin=margin, h_true=h_true, h_est=h_est, distance=distance,
-                       status=status, pos=pos)
+                       status=result.codes if result.codes is not None else status, pos=pos_sel)
         if k % cfg.record_every == 0 or k == steps:
             # every tensor here is fresh this step and never written to afterwards: no copies needed
             sample = dict(
-                t=torch.tensor(t, dtype=x.dtype),
                 x=x,
                 z=z,
                 zhat=zhat,
@@ -280,8 +393,10 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
                 qp_status=status,
                 objective=law_result.objective_before if law_result is not None else torch.zeros_like(margin),
             )
-            for name in RECORDED:
-                rec[name].append(sample[name].detach())
+            for name in RECORDED_TENSORS:
+                value = sample[name]
+                rec[name].append(value.detach() if value.requires_grad else value)
+            rec_t.append(t)
         if k % cfg.weight_snapshot_every == 0 or k == steps:
             weight_t.append(t)
             flat_w = [p.detach().reshape(cfg.batch, cfg.n_agents, -1) for p in bank.approximator.parameters()]
@@ -289,13 +404,19 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
         if k == steps:
             break
 
-        def field(tt: float, state: tuple[torch.Tensor, ...], u: torch.Tensor = u) -> tuple[torch.Tensor, ...]:
-            xs, zs, zhs = flat.unpack(state[0])
-            return (flat.pack(*_joint_field(local, external, bank, u, tt, (xs, zs, zhs))),)
+        if fused is not None:
+            fused.hold(u)
+            field = fused
+        else:
+
+            def field(tt: float, state: tuple[torch.Tensor, ...], u: torch.Tensor = u) -> tuple[torch.Tensor, ...]:
+                xs, zs, zhs = flat.unpack(state[0])
+                return (flat.pack(*_joint_field(local, external, bank, u, tt, (xs, zs, zhs))),)
 
         packed = flat.pack(x, z, bank.zhat)
         if reuse_k1:  # the first stage is this step's own x', z', zhat'
-            k1 = (flat.pack(local(x, u), z_dot, zhat_dot),)
+            k1 = (fused.first_stage(x, u, z_dot, zhat_dot) if fused is not None else
+                  flat.pack(local(x, u), z_dot, zhat_dot),)
             (packed,) = step_fn(field, t, (packed,), cfg.dt, k1=k1)
         else:
             (packed,) = step_fn(field, t, (packed,), cfg.dt)
@@ -304,6 +425,7 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
         t = (k + 1) * cfg.dt
     wall = time.perf_counter() - started
     record = SimulationRecord(
+        t=torch.tensor(rec_t, dtype=x.dtype),
         **{name: torch.stack(values) for name, values in rec.items()},
         weight_t=torch.tensor(weight_t, dtype=x.dtype),
         weights=torch.stack(weights),
@@ -339,6 +461,7 @@ RECORDED = (
     "qp_status",
     "objective",
 )
+RECORDED_TENSORS = RECORDED[1:]
 
 
 def simulate(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from ..control.qp import QPStatus
@@ -14,15 +15,20 @@ class RunningMetrics:
 
     def __init__(self, batch: int, n_agents: int, like: torch.Tensor) -> None:
         opts = dict(dtype=like.dtype, device=like.device)
-        inf = torch.full((batch, n_agents), math.inf, **opts)
-        self.min_distance = inf.clone()
-        self.min_h_true = inf.clone()
-        self.min_h_est = inf.clone()
+        self._minima = torch.full((3, batch, n_agents), math.inf, **opts)  # distance, h_true, h_est
+        self.min_distance, self.min_h_true, self.min_h_est = self._minima.unbind(0)
         self.margin_valid = torch.zeros(batch, n_agents, **opts)
         self.sq_error = torch.zeros(batch, n_agents, **opts)
         self.sq_error_pos = torch.zeros(batch, n_agents, **opts)
-        self.status_counts = torch.zeros(batch, len(QPStatus), dtype=torch.long, device=like.device)
+        self._counts = np.zeros((batch, len(QPStatus)), dtype=np.int64)
+        self._rows = np.arange(batch)
+        self._device = like.device
         self.steps = 0
+
+    @property
+    def status_counts(self) -> torch.Tensor:
+        """``(B, len(QPStatus))`` int64: how often each scenario's QP ended with each status."""
+        return torch.as_tensor(self._counts.copy(), device=self._device)
 
     def update(
         self,
@@ -33,19 +39,19 @@ class RunningMetrics:
         h_true: torch.Tensor,
         h_est: torch.Tensor,
         distance: torch.Tensor,
-        status: torch.Tensor,
-        pos: list[int],
+        status: torch.Tensor | np.ndarray,
+        pos: list[int] | slice,
     ) -> None:
-        err = z - zhat  # (B, N, n)
-        sq = err.square()
-        err_norm = sq.sum(-1).sqrt()
-        torch.minimum(self.min_distance, distance, out=self.min_distance)
-        torch.minimum(self.min_h_true, h_true, out=self.min_h_true)
-        torch.minimum(self.min_h_est, h_est, out=self.min_h_est)
-        self.margin_valid += (margin >= err_norm).to(self.margin_valid.dtype)
-        self.sq_error += sq.sum(-1)
+        """Fold one step in: ``z``, ``zhat (B, N, n)``; ``margin``, ``h_true``, ``h_est``, ``distance (B, N)``;
+        ``status (B,)`` :class:`QPStatus` codes; ``pos`` the position entries of the state."""
+        sq = (z - zhat).square()  # (B, N, n)
+        sq_sum = sq.sum(-1)  # (B, N)
+        torch.minimum(self._minima, torch.stack([distance, h_true, h_est]), out=self._minima)
+        self.margin_valid += margin >= sq_sum.sqrt()
+        self.sq_error += sq_sum
         self.sq_error_pos += sq[..., pos].sum(-1)
-        self.status_counts += torch.nn.functional.one_hot(status, len(QPStatus))
+        codes = status if isinstance(status, np.ndarray) else status.cpu().numpy()
+        self._counts[self._rows, codes] += 1
         self.steps += 1
 
     def summaries(self, cfg, record, wall_time_s: float) -> list[dict]:

@@ -54,8 +54,8 @@ def observer_step(
     y_dot = derivative.update(y, y_dot_true) if derivative is not None else None
     if law is None:
         return None, y_dot
-    if type(law).step is ObserverLaw.step:  # y is checked above
-        return law.step(y=y, y_dot=y_dot, check=False), y_dot
+    if isinstance(law, ObserverLaw):  # y is checked above
+        return law.checked_step(y, y_dot), y_dot
     return law.step(y=y, y_dot=y_dot), y_dot
 
 
