@@ -52,4 +52,4 @@ def test_direct_law_step_equals_hooked_step():
     sim.law.register_step_pre_hook(lambda opt, args, kwargs: None)
     hooked = sim.run()
     for name, value in plain.record.tensors().items():
-        torch.testing.assert_close(value, hooked.record.tensors()[name], atol=0, rtol=0, msg=name)
+        torch.testing.assert_close(value, hooked.record.tensors()[name], atol=0, rtol=0, equal_nan=True, msg=name)

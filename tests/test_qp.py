@@ -277,3 +277,11 @@ def test_pd_nominal() -> None:
     torch.testing.assert_close(nom(x), torch.tensor([[2 * 3.2 - 3.0, 2 * 6.0 + 3.0]], dtype=F64))
     with pytest.raises(ConfigError, match="kp"):
         PDNominal(DEST, kp=0.0)
+
+
+def test_solver_options_the_backend_rejects_are_refused_up_front():
+    from aicbf_torch.control.qp import CbfClfQP
+    from aicbf_torch.exceptions import ConfigError
+
+    with pytest.raises(ConfigError, match="eps_abs_typo"):
+        CbfClfQP(2, solver="piqp", solver_options={"eps_abs_typo": 1e-9})

@@ -330,7 +330,7 @@ class SafetyController:
             warnings.warn(
                 f"QP solver {self.qp.solver!r} failed in {n_failed} scenario(s) at step {c.steps}: applied "
                 f"the {self.fallback.kind!r} fallback (status 'failed_fallback'); counted in qp_failures, "
-                f"warned once",
+                f"warned once" + (f"; the backend said: {self.qp.last_error}" if self.qp.last_error else ""),
                 RuntimeWarning,
                 stacklevel=3,
             )

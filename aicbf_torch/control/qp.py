@@ -229,6 +229,29 @@ class CbfClfQP:
         self._hi_touch = np.where(finite_hi, hi0 - self.active_tol * (1.0 + np.abs(hi0)), np.inf)
         self._P_hard = np.diag(np.r_[np.ones(input_dim), 2.0 * self.p])
         self._P_relaxed: dict[int, np.ndarray] = {}
+        self.last_error: str | None = None
+        if solver not in TORCH_SOLVERS:
+            self._check_options(solver_options)
+
+    def _check_options(self, given: Mapping[str, Any] | None) -> None:
+        """Solve a one-variable QP once so a backend that rejects the options fails here, not every step."""
+        P, q = np.eye(self.m + 1), np.zeros(self.m + 1)
+        G, h = np.zeros((1, self.m + 1)), np.ones(1)
+        G[0, 0] = 1.0
+        try:
+            if self._piqp_direct:
+                self._piqp_solve(P, q, G, h)
+            else:
+                problem = qpsolvers.Problem(
+                    scipy.sparse.csc_matrix(P) if self._sparse else P, q,
+                    scipy.sparse.csc_matrix(G) if self._sparse else G, h,
+                )
+                qpsolvers.solve_problem(problem, solver=self.solver, **self.options)
+        except Exception as exc:  # noqa: BLE001 - any backend error here is a settings error
+            raise ConfigError(
+                f"QP solver {self.solver!r} rejected its options {dict(given or {})}: {exc}; "
+                f"fix ControllerConfig.solver_options (names as the backend's settings)"
+            ) from None
 
     def backend(self, batch: int) -> str:
         """The solver used for a batch of ``batch`` scenarios (``auto`` resolved)."""
@@ -268,7 +291,8 @@ class CbfClfQP:
                 if not sol.found or sol.x is None:
                     return None
                 x = sol.x
-        except Exception:  # a backend crash counts as a failed solve; the policy handles it
+        except Exception as exc:  # a backend crash counts as a failed solve; the policy handles it
+            self.last_error = f"{type(exc).__name__}: {exc}"
             return None
         if not np.isfinite(x).all():
             return None

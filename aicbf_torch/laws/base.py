@@ -20,7 +20,8 @@ class LawStepResult:
         objective_before: ``J`` before the step, ``(B, N)``.
         objective_after: ``J`` after the last update, ``(B, N)``.
         iterations: updates applied to each agent, ``(B, N)`` int.
-        skipped: True when no output derivative was available yet (first sample).
+        skipped: True when no output derivative was available yet (first sample); the objectives
+            are then NaN (``J`` needs ``y'``).
         rates: the observers' ``zhat'`` ``(B, N, n)`` at the bank's estimates and the step's final
             weights, when the law's objective computed it (``None`` otherwise); the simulator
             reuses it instead of evaluating the observers again.
@@ -113,7 +114,8 @@ class ObserverLaw(torch.optim.Optimizer):
         self._rates = None
         if y_dot is None:
             if self.needs_output_derivative:
-                J, _ = self.evaluate(y, torch.zeros_like(y))
+                J, _ = self.evaluate(y, torch.zeros_like(y))  # for the observer's rates; J itself is undefined
+                J = torch.full_like(J, float("nan"))
                 return LawStepResult(J, J, torch.zeros_like(J, dtype=torch.long), skipped=True, rates=self._rates)
             y_dot = torch.zeros_like(y)
         self.bank.check_finite("output derivative y_dot", y_dot)

@@ -338,7 +338,7 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
     steps = cfg.steps
     controller.reset()
     sim.derivative.reset()
-    metrics = RunningMetrics(cfg.batch, cfg.n_agents, like=x)
+    metrics = RunningMetrics(cfg.batch, cfg.n_agents, like=x, safety_radius=cfg.safety_radius)
     no_margin = x.new_zeros(cfg.batch, cfg.n_agents)  # (B, N), read only
     rec: dict[str, list[torch.Tensor]] = {k: [] for k in RECORDED_TENSORS}
     rec_t: list[float] = []
@@ -375,7 +375,8 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
         distance = torch.linalg.vector_norm(x[:, None, pos_sel] - z[..., pos_sel], dim=-1)  # (B, N)
         status = result.status_code.to(x.device)
         metrics.update(z=z, zhat=zhat, margin=margin, h_true=h_true, h_est=h_est, distance=distance,
-                       status=result.codes if result.codes is not None else status, pos=pos_sel)
+                       status=result.codes if result.codes is not None else status, pos=pos_sel,
+                       delta=result.delta, t=t)
         if k % cfg.record_every == 0 or k == steps:
             # every tensor here is fresh this step and never written to afterwards: no copies needed
             sample = dict(
@@ -425,15 +426,16 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
         t = (k + 1) * cfg.dt
     wall = time.perf_counter() - started
     record = SimulationRecord(
-        t=torch.tensor(rec_t, dtype=x.dtype),
+        t=torch.tensor(rec_t, dtype=x.dtype, device=x.device),
         **{name: torch.stack(values) for name, values in rec.items()},
-        weight_t=torch.tensor(weight_t, dtype=x.dtype),
+        weight_t=torch.tensor(weight_t, dtype=x.dtype, device=x.device),
         weights=torch.stack(weights),
         x_goal=sim.x_goal.clone(),
         position_indices=tuple(pos),
         meta=dict(
             scenario=cfg.name,
             mode=cfg.mode,
+            barrier=controller.barrier.name,
             safety_radius=cfg.safety_radius,
             r_min=controller.config.r_min,
             dt=cfg.dt,

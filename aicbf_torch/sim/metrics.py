@@ -13,11 +13,15 @@ from ..control.qp import QPStatus
 class RunningMetrics:
     """Running minima, counts and sums over all steps (independent of the record's decimation)."""
 
-    def __init__(self, batch: int, n_agents: int, like: torch.Tensor) -> None:
+    def __init__(self, batch: int, n_agents: int, like: torch.Tensor, safety_radius: float = 0.0) -> None:
         opts = dict(dtype=like.dtype, device=like.device)
         self._minima = torch.full((3, batch, n_agents), math.inf, **opts)  # distance, h_true, h_est
         self.min_distance, self.min_h_true, self.min_h_est = self._minima.unbind(0)
         self.margin_valid = torch.zeros(batch, n_agents, **opts)
+        self.safety_radius = float(safety_radius)
+        self.first_collision = torch.full((batch, n_agents), math.inf, **opts)  # first time below the radius
+        self.max_delta = torch.full((batch,), -math.inf, **opts)
+        self.est_barrier_negative = torch.zeros(batch, dtype=torch.long, device=like.device)
         self.sq_error = torch.zeros(batch, n_agents, **opts)
         self.sq_error_pos = torch.zeros(batch, n_agents, **opts)
         self._counts = np.zeros((batch, len(QPStatus)), dtype=np.int64)
@@ -41,9 +45,12 @@ class RunningMetrics:
         distance: torch.Tensor,
         status: torch.Tensor | np.ndarray,
         pos: list[int] | slice,
+        delta: torch.Tensor,
+        t: float,
     ) -> None:
         """Fold one step in: ``z``, ``zhat (B, N, n)``; ``margin``, ``h_true``, ``h_est``, ``distance (B, N)``;
-        ``status (B,)`` :class:`QPStatus` codes; ``pos`` the position entries of the state."""
+        ``status (B,)`` :class:`QPStatus` codes; ``pos`` the position entries of the state; ``delta (B,)``;
+        ``t`` the step's time."""
         sq = (z - zhat).square()  # (B, N, n)
         sq_sum = sq.sum(-1)  # (B, N)
         torch.minimum(self._minima, torch.stack([distance, h_true, h_est]), out=self._minima)
@@ -52,11 +59,16 @@ class RunningMetrics:
         self.sq_error_pos += sq[..., pos].sum(-1)
         codes = status if isinstance(status, np.ndarray) else status.cpu().numpy()
         self._counts[self._rows, codes] += 1
+        newly = (distance < self.safety_radius) & torch.isinf(self.first_collision)
+        self.first_collision.masked_fill_(newly, t)
+        torch.maximum(self.max_delta, delta.to(self.max_delta.dtype), out=self.max_delta)
+        self.est_barrier_negative += (h_est < -1e-6).any(-1)
         self.steps += 1
 
     def summaries(self, cfg, record, wall_time_s: float) -> list[dict]:
         """One JSON-able summary per scenario (see docs/reproduction.md for the keys)."""
         pos = list(record.position_indices)
+        names = record.meta.get("agent_names") or [f"UAV-{i + 1}" for i in range(cfg.n_agents)]
         out = []
         for b in range(cfg.batch):
             x_final = record.x[-1, b]
@@ -67,6 +79,7 @@ class RunningMetrics:
                 dict(
                     scenario=cfg.name,
                     mode=cfg.mode,
+                    barrier=record.meta.get("barrier"),
                     seed=cfg.seed,
                     T=cfg.T,
                     dt=cfg.dt,
@@ -78,11 +91,14 @@ class RunningMetrics:
                     min_true_distance=min(min_dist),
                     min_true_distance_per_agent=min_dist,
                     collisions=[i for i, d in enumerate(min_dist) if d < cfg.safety_radius],
-                    first_collision_time=_first_below(record, b, cfg.safety_radius),
+                    collided_with=[names[i] for i, d in enumerate(min_dist) if d < cfg.safety_radius],
+                    first_collision_time={str(i): v for i, v in enumerate(self.first_collision[b].tolist())
+                                          if math.isfinite(v)},
                     min_true_h=float(self.min_h_true[b].min()),
                     min_est_h=float(self.min_h_est[b].min()),
                     min_true_h_per_agent=self.min_h_true[b].tolist(),
                     min_est_h_per_agent=self.min_h_est[b].tolist(),
+                    est_barrier_negative_steps=int(self.est_barrier_negative[b]),
                     est_error_rms=dict(
                         full_state=(self.sq_error[b] / self.steps).sqrt().tolist(),
                         position=(self.sq_error_pos[b] / self.steps).sqrt().tolist(),
@@ -91,20 +107,9 @@ class RunningMetrics:
                     margin_validity=float(self.margin_valid[b].mean() / self.steps),
                     qp_failures=counts[int(QPStatus.FAILED_FALLBACK)],
                     cbf_relaxed_steps=counts[int(QPStatus.CBF_RELAXED)],
-                    max_delta=float(record.delta[:, b].max()),
+                    max_delta=float(self.max_delta[b]),
                     final_weight_norm=record.weight_norm[-1, b].tolist(),
                     wall_time_s=wall_time_s,
                 )
             )
         return out
-
-
-def _first_below(record, b: int, radius: float) -> dict[str, float]:
-    """First recorded time each agent came closer than ``radius`` (agents that never did are absent)."""
-    below = record.distance[:, b] < radius  # (K, N)
-    out = {}
-    for i in range(below.shape[1]):
-        idx = below[:, i].nonzero()
-        if len(idx):
-            out[str(i)] = float(record.t[idx[0, 0]])
-    return out

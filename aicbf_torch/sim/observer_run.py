@@ -105,5 +105,9 @@ def run_observers(
         bank.zhat.copy_(zhat)
         t = (k + 1) * dt
     return ObserverTrajectory(
-        torch.tensor(ts, dtype=z.dtype), torch.stack(zs), torch.stack(zhats), torch.stack(norms), torch.stack(objs)
+        torch.tensor(ts, dtype=z.dtype, device=z.device),
+        torch.stack(zs),
+        torch.stack(zhats),
+        torch.stack(norms),
+        torch.stack(objs),
     )
