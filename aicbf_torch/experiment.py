@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
 from torch import nn
 
+from .atomic import atomic_write_bytes
 from .barriers.base import Barrier
 from .observers.bank import ObserverBank
 from .scenarios.config import MODES, ScenarioConfig
@@ -18,20 +17,9 @@ from .sim.closed_loop import SimulationResult, simulate
 
 
 def write_json(path: str | Path, data: object) -> Path:
-    """Write ``data`` as indented JSON atomically (temporary file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=2, sort_keys=True)
-            fh.write("\n")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """Write ``data`` as indented JSON atomically (:func:`aicbf_torch.atomic.atomic_write_bytes`)."""
+    text = json.dumps(data, indent=2, sort_keys=True) + "\n"
+    return atomic_write_bytes(path, text.encode())
 
 
 def summary_document(result: SimulationResult) -> dict:

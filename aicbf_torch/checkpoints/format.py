@@ -20,7 +20,6 @@ import hashlib
 import json
 import math
 import os
-import secrets
 import struct
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,7 @@ import torch
 from safetensors.torch import load as _st_load
 from safetensors.torch import save as _st_save
 
+from ..atomic import atomic_write_bytes
 from ..exceptions import CheckpointError
 
 FORMAT_NAME = "aicbf-torch/observer"
@@ -91,62 +91,24 @@ def encode(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> bytes:
 
 
 # -- atomic write ----------------------------------------------------------------------------------
-def _write_all(fd: int, data: bytes) -> None:
-    view = memoryview(data)
-    while view:
-        written = os.write(fd, view)
-        view = view[written:]
-
-
-def _fsync_directory(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:  # e.g. Windows, where directories cannot be opened
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def atomic_write(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` so that readers see the old file or the new one, never a mix.
+    """Write checkpoint bytes with :func:`aicbf_torch.atomic.atomic_write_bytes` (old file or new one, never a mix).
 
-    The bytes go to a temporary file in the same directory, are flushed and ``fsync``-ed, the file
-    is renamed over ``path`` with ``os.replace`` and the directory is ``fsync``-ed. On any failure the
-    temporary file is removed and ``path`` is left as it was.
+    A directory as ``path`` or an ``OSError`` on the way becomes a :class:`CheckpointError`; any
+    previous file at ``path`` is then unchanged.
     """
     path = Path(path)
     if path.is_dir():
         raise CheckpointError(
             f"checkpoint path {str(path)!r} is a directory; give a file name, e.g. {path}/observer.safetensors"
         )
-    directory = path.parent if str(path.parent) else Path(".")
-    directory.mkdir(parents=True, exist_ok=True)
-    tmp = directory / f".{path.name}.{secrets.token_hex(6)}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
     try:
-        try:
-            _write_all(fd, data)
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    except BaseException as exc:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        if isinstance(exc, OSError):
-            raise CheckpointError(
-                f"could not write checkpoint {str(path)!r}: {exc}; any previous file there is unchanged — "
-                "free disk space or fix the permissions and save again"
-            ) from exc
-        raise
-    _fsync_directory(directory)
-    return path
+        return atomic_write_bytes(path, data)
+    except OSError as exc:
+        raise CheckpointError(
+            f"could not write checkpoint {str(path)!r}: {exc}; any previous file there is unchanged — "
+            "free disk space or fix the permissions and save again"
+        ) from exc
 
 
 # -- reading -----------------------------------------------------------------------------------------
