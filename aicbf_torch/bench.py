@@ -13,6 +13,9 @@ Measured in one run, on the paper scenario unless said otherwise:
 - the numpy + cvxpy reference of ``benchmarks/numpy_cvxpy_reference.py`` (cvxpy problem rebuilt
   every step; the parametrised variant is reported as extra information).
 
+As extra information (not the targets' definition, which is B = 1), ``per_scenario_at_b1024``
+relates the B = 1024 run's per-scenario step cost to the bare PIQP solve and to the reference.
+
 Every time is the median over ``repeats`` runs of the mean per-step wall time of a run (the
 first run of each configuration is a discarded warm-up). Torch runs on one thread
 (``torch.set_num_threads(1)``) unless ``threads`` says otherwise: the per-step tensors are tiny,
@@ -285,6 +288,13 @@ def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0) 
         "p3_n64_over_n4": agents["64"]["step_us"] / agents["4"]["step_us"],
     }
     out.update(ratios)
+    per_scenario = batch["1024"]["per_scenario_us"]
+    out["per_scenario_at_b1024"] = {
+        "note": "extra information: the targets' p1 and speedup are defined at B = 1; these use the "
+                "per-scenario step cost of the B = 1024 batched run instead",
+        "step_over_bare_piqp": per_scenario / bare,
+        "speedup_vs_numpy_cvxpy": (ref["rebuild_step_us"] / per_scenario) if "rebuild_step_us" in ref else None,
+    }
     out["targets"] = {
         k: {"target": f"{op} {v}", "measured": ratios[k],
             "met": None if ratios[k] is None else (ratios[k] <= v if op == "<=" else ratios[k] >= v)}
@@ -316,6 +326,10 @@ def _format(result: dict[str, Any]) -> str:
     for k, t in result["targets"].items():
         measured = "n/a" if t["measured"] is None else f"{t['measured']:.3g}"
         lines.append(f"{k}: {measured} (target {t['target']}, {'met' if t['met'] else 'not met'})")
+    extra = result["per_scenario_at_b1024"]
+    speedup = extra["speedup_vs_numpy_cvxpy"]
+    lines.append(f"per scenario at B=1024 (not the targets' definition): {extra['step_over_bare_piqp']:.3g} x bare "
+                 f"PIQP, " + ("n/a" if speedup is None else f"{speedup:.3g} x faster than numpy+cvxpy"))
     lines.append(f"bench took {result['bench_wall_s']:.0f} s")
     return "\n".join(lines)
 

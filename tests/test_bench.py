@@ -30,4 +30,10 @@ def test_bench_command_writes_every_key(tmp_path, capsys):
     assert set(result["agent_scaling"]) == {"1", "4", "16", "64"}
     assert result["bare_piqp_us"] > 0 and "piqp.DenseSolver" in result["bare_piqp_method"]
     assert result["numpy_cvxpy_reference"]["max_abs_state_difference_vs_toolkit"] < 1e-5
-    assert "p1_step_over_bare_piqp" in capsys.readouterr().out
+    extra = result["per_scenario_at_b1024"]
+    per_scenario = result["batch_scaling"]["1024"]["per_scenario_us"]
+    assert extra["step_over_bare_piqp"] == pytest.approx(per_scenario / result["bare_piqp_us"])
+    assert extra["speedup_vs_numpy_cvxpy"] == pytest.approx(
+        result["numpy_cvxpy_reference"]["rebuild_step_us"] / per_scenario)
+    printed = capsys.readouterr().out
+    assert "p1_step_over_bare_piqp" in printed and "per scenario at B=1024" in printed
