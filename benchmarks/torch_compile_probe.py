@@ -62,7 +62,7 @@ def main() -> int:
     out["warm_cache_run_s_T1"] = _run(dataclasses.replace(on, T=1.0))[0]
     out["compiled_us_per_step"] = _steady_us(on)
     compiled.COMPILE_OPTIONS = {"options": {"cpp_wrapper": True}}
-    out["cold_compile_run_s_cpp_wrapper"] = _run(dataclasses.replace(on, T=1.0))[0]
+    out["first_run_s_cpp_wrapper_same_cache"] = _run(dataclasses.replace(on, T=1.0))[0]
     out["compiled_us_per_step_cpp_wrapper"] = _steady_us(on)
     out["eager_us_per_step_again"] = _steady_us(base)
     _, eager = _run(dataclasses.replace(base, T=3.0))
