@@ -202,12 +202,15 @@ def _positions(record: SimulationRecord, scenario: int) -> tuple[np.ndarray, np.
     return local, external, goal
 
 
-def _suptitle(fig: Figure, title: str, record: SimulationRecord) -> None:
+def _finish(fig: Figure, title: str, record: SimulationRecord, caption: str | None) -> Figure:
+    """Title ``fig`` with ``title`` and the run's scenario, mode and barrier, add ``caption``; return it."""
     meta = record.meta or {}
     parts = [str(meta[k]) for k in ("scenario", "mode") if meta.get(k) is not None]
     if meta.get("barrier") not in (None, meta.get("mode")):
         parts.append(f"barrier {meta['barrier']}")
     fig.suptitle(f"{title} ({', '.join(parts)})" if parts else title)
+    _add_caption(fig, caption)
+    return fig
 
 
 def _mark_destination(ax: Axes, goal: np.ndarray, label: str | None = "destination") -> None:
@@ -267,9 +270,7 @@ def fig4_snapshots(
     for ax in axes[n:]:
         ax.set_visible(False)
     axes[0].legend(fontsize=7, loc="best")
-    _suptitle(fig, "Snapshots of the local and external UAVs", record)
-    _add_caption(fig, caption)
-    return fig
+    return _finish(fig, "Snapshots of the local and external UAVs", record, caption)
 
 
 def fig5_trajectories(record: SimulationRecord, scenario: int = 0, caption: str | None = None) -> Figure:
@@ -294,9 +295,7 @@ def fig5_trajectories(record: SimulationRecord, scenario: int = 0, caption: str 
     ax.set_ylabel("y [m]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
-    _suptitle(fig, "Trajectories", record)
-    _add_caption(fig, caption)
-    return fig
+    return _finish(fig, "Trajectories", record, caption)
 
 
 def fig6a_estimates(record: SimulationRecord, scenario: int = 0, caption: str | None = None) -> Figure:
@@ -323,9 +322,7 @@ def fig6a_estimates(record: SimulationRecord, scenario: int = 0, caption: str | 
         axes[-1, j].set_xlabel("t [s]")
     axes[0, 0].set_title("x position")
     axes[0, 1].set_title("y position")
-    _suptitle(fig, "True vs estimated external positions", record)
-    _add_caption(fig, caption)
-    return fig
+    return _finish(fig, "True vs estimated external positions", record, caption)
 
 
 def _per_agent_plot(
@@ -349,9 +346,7 @@ def _per_agent_plot(
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
-    _suptitle(fig, title, record)
-    _add_caption(fig, caption)
-    return fig
+    return _finish(fig, title, record, caption)
 
 
 def fig7_weights(record: SimulationRecord, scenario: int = 0, caption: str | None = None) -> Figure:
@@ -376,9 +371,7 @@ def fig8_tracking(record: SimulationRecord, scenario: int = 0, caption: str | No
         ax.legend(fontsize=7, loc="best")
         ax.set_title(f"final error {local[-1, j] - goal[j]:+.3g} m", fontsize=9)
     axes[-1].set_xlabel("t [s]")
-    _suptitle(fig, "Tracking of the destination", record)
-    _add_caption(fig, caption)
-    return fig
+    return _finish(fig, "Tracking of the destination", record, caption)
 
 
 def fig9_barriers(record: SimulationRecord, scenario: int = 0, caption: str | None = None) -> Figure:
@@ -403,9 +396,7 @@ def fig9_barriers(record: SimulationRecord, scenario: int = 0, caption: str | No
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="best")
     axes[-1].set_xlabel("t [s]")
-    _suptitle(fig, "Barrier functions", record)
-    _add_caption(fig, caption)
-    return fig
+    return _finish(fig, "Barrier functions", record, caption)
 
 
 def fig10_delta(record: SimulationRecord, scenario: int = 0, caption: str | None = None) -> Figure:
@@ -427,9 +418,7 @@ def fig10_delta(record: SimulationRecord, scenario: int = 0, caption: str | None
         ax.set_ylabel("delta [-]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
-    _suptitle(fig, "CLF relaxation", record)
-    _add_caption(fig, caption)
-    return fig
+    return _finish(fig, "CLF relaxation", record, caption)
 
 
 def fig_distances(record: SimulationRecord, scenario: int = 0, caption: str | None = None) -> Figure:
