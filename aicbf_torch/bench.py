@@ -109,13 +109,13 @@ def _instrumented(sim: closed_loop.Simulation, timers: _Timers, qp_log: list | N
 
     original_observer_step = closed_loop.observer_step
     closed_loop.observer_step = timers.wrap("observer_and_law", original_observer_step)
-    controller.rows = timers.wrap("barrier_rows_and_clf", controller.rows)
+    controller._rows = timers.wrap("barrier_rows_and_clf", controller._rows)
     qp.solve = timers.wrap("qp_total", logged_solve)
     try:
         yield backend_time
     finally:
         closed_loop.observer_step = original_observer_step
-        del controller.rows
+        del controller._rows
         del qp.solve
 
 

@@ -1,4 +1,4 @@
-"""The paper's claims (method.md §6), measured on the true states of the shipped scenarios.
+"""The paper's claims, measured on the true states of the shipped scenarios (docs/reproduction.md).
 
 Each claim names the runs it needs, a measurement and an explicit threshold. ``aicbf claims``
 regenerates the table of ``docs/reproduction.md``; ``tests/test_claims.py`` asserts the same
@@ -38,12 +38,15 @@ RUNS: dict[str, tuple[str, dict]] = {
     "static": ("paper-static/full-output", {}),
     "static_nominal": ("paper-static/full-output", {"mode": "none"}),
     "same_goal": ("paper-same-goal/full-output", {}),
+    "same_goal_oracle": ("paper-same-goal/full-output", {"mode": "oracle"}),
     "fig11_none": ("fig11/full-output", {"mode": "none"}),
     "fig11_cbf": ("fig11/full-output", {"mode": "cbf"}),
     "fig11_aicbf": ("fig11/full-output", {"mode": "aicbf"}),
+    "fig11_oracle": ("fig11/full-output", {"mode": "oracle"}),
     "fig11_positions_none": ("fig11", {"mode": "none"}),
     "fig11_positions_cbf": ("fig11", {"mode": "cbf"}),
     "fig11_positions_aicbf": ("fig11", {"mode": "aicbf"}),
+    "fig11_positions_oracle": ("fig11", {"mode": "oracle"}),
 }
 
 
@@ -141,10 +144,11 @@ def fig6b(r: dict[str, SimulationResult]) -> tuple[dict, bool, str]:
     return values, ok, "" if ok else f"path deviates by {deviation:.2f} m (threshold {STATIC_DEVIATION_M} m)"
 
 
-def fig6c(r: dict[str, SimulationResult]) -> tuple[dict, bool, str]:
-    s = r["same_goal"].summary
+def fig6c(r: dict[str, SimulationResult], key: str = "same_goal") -> tuple[dict, bool, str]:
+    s = r[key].summary
     values = dict(collisions=s["collisions"], goal_error=round(s["goal_error"], 3),
-                  min_true_distance_uav2=round(s["min_true_distance_per_agent"][1], 3))
+                  min_true_distance_uav2=round(s["min_true_distance_per_agent"][1], 3),
+                  own_barrier_negative_steps=s["own_barrier_negative_steps"])
     ok = 1 not in s["collisions"] and not s["reached_goal"]
     reason = "" if ok else ("collides with UAV-2" if 1 in s["collisions"] else "reaches the goal: no conflict arose")
     return values, ok, reason
@@ -202,6 +206,14 @@ def fig10(r: dict[str, SimulationResult]) -> tuple[dict, bool, str]:
     return values, ok, reason
 
 
+def fig11_oracle(r: dict[str, SimulationResult], prefix: str = "fig11_") -> tuple[dict, bool, str]:
+    s = r[f"{prefix}oracle"].summary
+    values = dict(collisions_oracle=s["collisions"], min_distance_oracle=round(s["min_true_distance"], 3),
+                  goal_error=round(s["goal_error"], 3))
+    ok = not s["collisions"] and s["reached_goal"]
+    return values, ok, "" if ok else f"the oracle collides with {_collision_text(s)} or misses the goal"
+
+
 def fig11(r: dict[str, SimulationResult], prefix: str = "fig11_") -> tuple[dict, bool, str]:
     got = {m: r[f"{prefix}{m}"].summary["collisions"] for m in ("none", "cbf", "aicbf")}
     values = {f"collisions_{m}": v for m, v in got.items()}
@@ -227,6 +239,8 @@ CLAIMS: list[Claim] = [
     Claim("6b", "with static external UAVs the path barely deviates", ("static", "static_nominal"), fig6b),
     Claim("6c", "with UAV-2's destination at the local one, safety wins over reaching the goal",
           ("same_goal",), fig6c),
+    Claim("6c", "same, oracle (the barrier on the true external states): the bound of any estimator",
+          ("same_goal_oracle",), lambda r: fig6c(r, key="same_goal_oracle")),
     Claim("7", "the NN weight norm converges", ("headline",), fig7),
     Claim("8", "tracking error in x and y goes to ~0", ("headline",), fig8),
     Claim("9", "every AI-CBF h_i stays >= 0, dipping near 0 when a UAV passes", ("headline",), fig9),
@@ -236,6 +250,10 @@ CLAIMS: list[Claim] = [
     Claim("11", "same, positions measured only",
           ("fig11_positions_none", "fig11_positions_cbf", "fig11_positions_aicbf"),
           lambda r: fig11(r, prefix="fig11_positions_")),
+    Claim("11", "oracle (true external states): avoids both UAVs and reaches the goal", ("fig11_oracle",),
+          fig11_oracle),
+    Claim("11", "same, positions measured only", ("fig11_positions_oracle",),
+          lambda r: fig11_oracle(r, prefix="fig11_positions_")),
 ]
 
 

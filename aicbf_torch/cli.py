@@ -1,4 +1,4 @@
-"""The ``aicbf`` command line: list, run, compare, train-observer, claims, ablate, bench."""
+"""The ``aicbf`` command line: list, run, compare, montecarlo, train-observer, claims, ablate, bench."""
 
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ def _add_scenario(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario name (see `aicbf list`)")
     p.add_argument("--T", type=float, help="duration [s]")
     p.add_argument("--dt", type=float, help="control step [s]")
-    p.add_argument("--seed", type=int, help="seed of the random parts (features, random scenario, jitter)")
+    p.add_argument("--seed", type=int, help="seed of the random scenario families' geometry and the batch jitter")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a setting by dotted key, e.g. --set law.alpha=2 --set controller.r_min=0.4")
 
@@ -126,6 +126,36 @@ def cmd_claims(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_montecarlo(args: argparse.Namespace) -> int:
+    from .montecarlo import parse_seeds, run_montecarlo, write_reports
+
+    seeds = parse_seeds(args.seeds)
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    out = args.out or Path("runs") / "montecarlo" / args.family.replace("/", "_")
+    overrides = _parse_sets(args.set or [])
+    total = len(seeds) * len(modes)
+    done = [0]
+
+    def progress(chunk, rows) -> None:
+        done[0] += len(rows)
+        if not args.quiet:
+            print(f"  {chunk.mode}: seeds {chunk.seeds[0]}..{chunk.seeds[-1]} done "
+                  f"({rows[0]['batch_wall_time_s']:.1f} s), {done[0]}/{total}", file=sys.stderr)
+
+    rows = run_montecarlo(args.family, seeds, modes, out, T=args.T, overrides=overrides, workers=args.workers,
+                          backend=args.backend, chunk_size=args.chunk, on_chunk=progress)
+    command = "aicbf " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("aicbf") else (
+        f"aicbf montecarlo {args.family} --seeds {args.seeds} --modes {args.modes} --T {args.T:g}")
+    doc = write_reports(rows, modes, out, args.family, command)
+    for mode, a in doc["modes"].items():
+        lo, hi = a["collision_ci95"]
+        print(f"{mode:8s} scenarios={a['scenarios']} collision_rate={100 * a['collision_rate']:.1f}% "
+              f"[{100 * lo:.1f}, {100 * hi:.1f}] goal_rate={100 * a['goal_rate']:.1f}% "
+              f"median_time_to_goal={a['median_time_to_goal']}")
+    print(f"wrote {out}/results.jsonl, montecarlo.json, montecarlo.md, montecarlo.png")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="aicbf", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -133,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="run a scenario: summary.json, figures, TensorBoard events")
     _add_common(run, "runs/<scenario>/<mode>")
-    run.add_argument("--mode", choices=MODES, help="barrier mode (Fig. 11): none, cbf, aicbf")
+    run.add_argument("--mode", choices=MODES, help="barrier mode: none, cbf, aicbf (Fig. 11) or oracle")
     run.add_argument("--batch", type=int, help="run B copies of the scenario in one batched computation")
     run.add_argument("--observer-checkpoint", type=Path, help="warm-start the observers from this checkpoint")
     run.set_defaults(func=cmd_run)
@@ -146,6 +176,19 @@ def build_parser() -> argparse.ArgumentParser:
     claims.add_argument("--update", type=Path, help="rewrite the claims table of this markdown file")
     claims.add_argument("--json", type=Path, help="also write the rows as JSON")
     claims.set_defaults(func=cmd_claims)
+
+    mc = sub.add_parser("montecarlo", help="seeded scenarios of a family in every mode, against the oracle")
+    mc.add_argument("family", help="random, random-N, maneuver, maneuver-N (each also /full-output)")
+    mc.add_argument("--seeds", default="0:100", help="A:B (A to B-1), A-B or a comma list (default 0:100)")
+    mc.add_argument("--modes", default="none,cbf,aicbf,oracle", help="comma list (default none,cbf,aicbf,oracle)")
+    mc.add_argument("--T", type=float, default=15.0, help="duration of every run [s] (default 15)")
+    mc.add_argument("--out", type=Path, help="output folder (default runs/montecarlo/<family>)")
+    mc.add_argument("--set", action="append", metavar="KEY=VALUE", help="a setting for every scenario")
+    mc.add_argument("--workers", type=int, default=1, help="processes (local) or Ray tasks (default 1)")
+    mc.add_argument("--backend", choices=("local", "ray"), default="local")
+    mc.add_argument("--chunk", type=int, help="scenarios per batched run (default: seeds / workers, at most 250)")
+    mc.add_argument("--quiet", action="store_true", help="no progress lines")
+    mc.set_defaults(func=cmd_montecarlo)
 
     from .bench import add_bench_command
     from .sweeps import add_ablate_command

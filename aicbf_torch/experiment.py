@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -11,14 +10,16 @@ from torch import nn
 
 from .atomic import atomic_write_bytes
 from .barriers.base import Barrier
+from .jsonsafe import dumps
 from .observers.bank import ObserverBank
 from .scenarios.config import MODES, ScenarioConfig
 from .sim.closed_loop import SimulationResult, simulate
 
 
 def write_json(path: str | Path, data: object) -> Path:
-    """Write ``data`` as indented JSON atomically (:func:`aicbf_torch.atomic.atomic_write_bytes`)."""
-    text = json.dumps(data, indent=2, sort_keys=True) + "\n"
+    """Write ``data`` as indented strict JSON (NaN and Inf as ``null``) atomically
+    (:func:`aicbf_torch.atomic.atomic_write_bytes`)."""
+    text = dumps(data, indent=2, sort_keys=True) + "\n"
     return atomic_write_bytes(path, text.encode())
 
 

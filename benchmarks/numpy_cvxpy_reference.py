@@ -1,7 +1,8 @@
 """The paper scenario's closed loop written plainly with numpy and cvxpy, as a researcher would.
 
 One Python loop over time, loops over the external agents, hand-derived Lie derivatives of the
-position barrier (relative degree 2, the paper scenario's default), and a cvxpy problem built
+position barrier (relative degree 2, the paper scenario's default: ``zhat''`` along the observer's
+field with the law's weight rate, the margin's sampled differences), and a cvxpy problem built
 anew at every step (``rebuild=True``) or, as extra information, once with cvxpy parameters
 (``rebuild=False``). The numbers (observer matrices, random features, gains) are taken from the
 toolkit's own build of the scenario, so both integrate the same system; :func:`run_reference`
@@ -32,7 +33,7 @@ def _params(sim) -> dict:
         nkv=sim.controller.nominal.kv, P_clf=ctl.clf.P.numpy(), clf_rate=cfg.clf_rate, p=cfg.p, gamma=cfg.gamma,
         r_min=cfg.r_min, k1=ctl.barrier.alpha1.gain, k=ctl.class_k.gain,
         x0=sim.x0[0].numpy().copy(), z0=sim.z0[0].numpy().copy(), zhat0=sim.bank.zhat[0].numpy().copy(),
-        W0=approx.W[0].detach().numpy().copy(),
+        W0=approx.W[0].detach().numpy().copy(), anchored=bank.reference != "origin",
     )
 
 
@@ -53,8 +54,14 @@ def run_reference(sim, steps: int, *, rebuild: bool = True, solver: str | None =
     def phi(zh):
         return np.tanh(V @ ((zh - P["off"]) / P["scale"]) + b)
 
-    def observer_rate(zh, Wi, y):
-        return A @ zh + Wi.T @ phi(zh) + H @ (y - C @ zh)
+    zref = P["zhat0"] if P["anchored"] else np.zeros_like(P["zhat0"])
+
+    def observer_rate(zh, Wi, y, i):
+        return A @ (zh - zref[i]) + Wi.T @ phi(zh) + H @ (y - C @ zh)
+
+    def observer_jacobian(zh, Wi):  # d(zhat')/d(zhat) = A_c + W^T diag(1 - phi^2) V diag(1 / scale)
+        ph = phi(zh)
+        return P["Ac"] + Wi.T @ ((1 - ph**2)[:, None] * V / P["scale"][None, :])
 
     def external_rate(zi, i):
         p, v = zi[:2], zi[2:]
@@ -70,7 +77,7 @@ def run_reference(sim, steps: int, *, rebuild: bool = True, solver: str | None =
     def field(xx, zz, zh, u):
         xd = local_rate(xx, u)
         zd = np.array([external_rate(zz[i], i) for i in range(N)])
-        zhd = np.array([observer_rate(zh[i], W[i], C @ zz[i]) for i in range(N)])
+        zhd = np.array([observer_rate(zh[i], W[i], C @ zz[i], i) for i in range(N)])
         return xd, zd, zhd
 
     if not rebuild:
@@ -84,18 +91,28 @@ def run_reference(sim, steps: int, *, rebuild: bool = True, solver: str | None =
 
     xs = [x.copy()]
     y_prev = None
+    margin_prev, margin_rate_prev = None, None
     started = time.perf_counter()
     for _ in range(steps):
         ys = np.array([C @ z[i] for i in range(N)])
+        W_rate = np.zeros_like(W)
         if y_prev is not None:  # the paper's law (19), one update per sample
             y_dot = (ys - y_prev) / dt
             for i in range(N):
-                e = (y_dot[i] - C @ observer_rate(zhat[i], W[i], ys[i])) - M @ (ys[i] - C @ zhat[i])
-                W[i] = W[i] + P["alpha"] * dt * np.outer(phi(zhat[i]), e @ C)
+                e = (y_dot[i] - C @ observer_rate(zhat[i], W[i], ys[i], i)) - M @ (ys[i] - C @ zhat[i])
+                W_rate[i] = P["alpha"] * np.outer(phi(zhat[i]), e @ C)
+                W[i] = W[i] + dt * W_rate[i]
         else:
             y_dot = None
         y_prev = ys
-        zhat_dot = np.array([observer_rate(zhat[i], W[i], ys[i]) for i in range(N)])
+        zhat_dot = np.array([observer_rate(zhat[i], W[i], ys[i], i) for i in range(N)])
+        y_dot_used = y_dot if y_dot is not None else zhat_dot @ C.T
+        margins = np.array([np.linalg.norm(ys[i] - C @ zhat[i]) / np.sqrt(P["gamma"]) for i in range(N)])
+        margin_dots = np.zeros(N) if margin_prev is None else (margins - margin_prev) / dt
+        margin_ddots = np.zeros(N) if margin_rate_prev is None else (margin_dots - margin_rate_prev) / dt
+        if margin_prev is not None:
+            margin_rate_prev = margin_dots
+        margin_prev = margins
         # nominal input and the Lyapunov CLF V = e^T P e
         e_x = x - P["x_goal"]
         u_nom = -P["nkp"] * e_x[:2] - P["nkv"] * e_x[2:]
@@ -111,13 +128,7 @@ def run_reference(sim, steps: int, *, rebuild: bool = True, solver: str | None =
         Jf[2, 2] = Jf[3, 3] = -P["local_drag"]
         rows_a, rows_b = np.zeros((N, 2)), np.zeros(N)
         for i in range(N):
-            yt = ys[i] - C @ zhat[i]
-            margin = np.linalg.norm(yt) / np.sqrt(P["gamma"])
-            if y_dot is not None:
-                ytd = y_dot[i] - C @ zhat_dot[i]
-                margin_dot = yt @ ytd / (np.linalg.norm(yt) * np.sqrt(P["gamma"]))
-            else:
-                margin_dot = 0.0
+            margin, margin_dot, margin_ddot = margins[i], margin_dots[i], margin_ddots[i]
             d = x[:2] - zhat[i, :2]
             rho = np.linalg.norm(d)
             nu = d / rho
@@ -132,10 +143,11 @@ def run_reference(sim, steps: int, *, rebuild: bool = True, solver: str | None =
             pz[:2] = -curv - P["k1"] * nu
             pzd = np.zeros(4)
             pzd[:2] = -nu
-            zdd = np.zeros(4)
-            zdd[:2] = zhat_dot[i, 2:]
+            # zhat'' along the observer's field, the output rate and the law's weight rate
+            zdd = observer_jacobian(zhat[i], W[i]) @ zhat_dot[i] + H @ y_dot_used[i] + W_rate[i].T @ phi(zhat[i])
             rows_a[i] = px @ g
-            rows_b[i] = px @ f + pz @ zhat_dot[i] + pzd @ zdd - P["k1"] * margin_dot + P["k"] * psi
+            rows_b[i] = (px @ f + pz @ zhat_dot[i] + pzd @ zdd - P["k1"] * margin_dot - margin_ddot
+                         + P["k"] * psi)
         if rebuild:
             u_var, d_var = cp.Variable(2), cp.Variable()
             constraints = [rows_a[i] @ u_var + rows_b[i] >= 0 for i in range(N)]

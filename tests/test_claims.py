@@ -55,20 +55,28 @@ def test_fig6a_positions_only_velocity_stays_unestimated(runs):
 
 
 def test_fig6b_static_uavs_deviation(runs):
-    """Not reproduced: the path leaves the nominal one by more than 0.5 m, without collisions."""
     values, ok, _ = claims.fig6b(runs)
     assert values["collisions"] == []
     assert values["goal_error"] <= GOAL_TOLERANCE
-    assert values["max_deviation_from_nominal_path"] >= claims.STATIC_DEVIATION_M
-    assert not ok
+    assert values["max_deviation_from_nominal_path"] < claims.STATIC_DEVIATION_M
+    assert ok
 
 
 def test_fig6c_same_goal_collides_with_uav2(runs):
-    """Not reproduced: the barrier on the estimates does not keep UAV-2 away at the shared goal."""
+    """Not reproduced: the barrier on the estimates grazes UAV-2 at the shared goal (0.49 m), its own
+    barrier below zero where psi drifts under the learned weights' jumps (tests/test_exact_rows.py)."""
     values, ok, _ = claims.fig6c(runs)
     assert 1 in values["collisions"]
     assert values["min_true_distance_uav2"] < SAFETY_RADIUS
+    assert values["own_barrier_negative_steps"] > 0
     assert not ok
+
+
+def test_fig6c_oracle_keeps_uav2_away(runs):
+    values, ok, _ = claims.fig6c(runs, key="same_goal_oracle")
+    assert values["collisions"] == [] and values["own_barrier_negative_steps"] == 0
+    assert values["min_true_distance_uav2"] >= SAFETY_RADIUS and values["goal_error"] > GOAL_TOLERANCE
+    assert ok
 
 
 def test_fig7_weight_norm_settles(runs):
@@ -83,10 +91,13 @@ def test_fig8_tracking_error_vanishes(runs):
 
 
 def test_fig9_barriers_stay_nonnegative_and_dip(runs):
+    """Half reproduced: every h_i stays >= 0, but with exact rows no UAV passes within 0.5 of h = 0."""
+    values, ok, _ = claims.fig9(runs)
     s = runs["headline"].summary
     assert s["min_est_h"] >= -claims.BARRIER_TOL
     assert s["min_true_h"] >= 0.0
-    assert s["min_est_h"] < claims.BARRIER_DIP
+    assert s["min_est_h"] >= claims.BARRIER_DIP
+    assert not ok
 
 
 def test_fig10_delta_rises_only_when_safety_overrides(runs):
@@ -99,23 +110,27 @@ def test_fig10_delta_rises_only_when_safety_overrides(runs):
 
 
 def test_fig11_modes(runs):
-    """Not reproduced: no CBF collides with both as in the paper, but so do CBF and AI-CBF."""
     values, ok, _ = claims.fig11(runs)
     assert values["collisions_none"] == [0, 1]
-    assert 0 in values["collisions_cbf"]
-    assert values["collisions_aicbf"], "AI-CBF now avoids both in fig11: update docs/reproduction.md"
-    assert values["margin_validity_aicbf"] < 0.5  # gamma = 1.5 does not bound the error (C = I)
-    assert not ok
+    assert values["collisions_cbf"] == [0]
+    assert values["collisions_aicbf"] == []
+    assert ok
 
 
 def test_fig11_modes_positions_only(runs):
-    """Not reproduced: with positions measured, CBF avoids both and AI-CBF grazes UAV-2."""
     values, ok, _ = claims.fig11(runs, prefix="fig11_positions_")
     assert values["collisions_none"] == [0, 1]
-    assert values["collisions_cbf"] == []
-    assert values["collisions_aicbf"] == [1]
-    assert values["min_distance_aicbf"] > 0.4  # within 0.1 m of the safety radius
-    assert not ok
+    assert values["collisions_cbf"] == [0]
+    assert values["collisions_aicbf"] == []
+    assert values["margin_validity_aicbf"] == 0.0  # gamma = 1.5 cannot bound the position error when C = [I 0]
+    assert ok
+
+
+@pytest.mark.parametrize("prefix", ["fig11_", "fig11_positions_"])
+def test_fig11_oracle_avoids_both(runs, prefix):
+    values, ok, _ = claims.fig11_oracle(runs, prefix=prefix)
+    assert values["collisions_oracle"] == [] and values["min_distance_oracle"] >= SAFETY_RADIUS
+    assert ok
 
 
 def test_table_lists_every_claim(runs):

@@ -28,6 +28,8 @@ class Barrier:
         produces_rows: ``False`` for the no-barrier mode (no QP rows at all).
         alpha1: for ``relative_degree == 2``, the inner class-K function of
             ``psi1 = h' + alpha1(h)``.
+        error_indices: the state entries of ``zhat`` the barrier reads (its margin must bound the
+            estimation error of these; ``None``: the whole state).
     """
 
     name = "custom"
@@ -35,6 +37,7 @@ class Barrier:
     uses_margin: bool = True
     produces_rows: bool = True
     alpha1: ClassK | None = None
+    error_indices: tuple[int, ...] | None = None
 
     def h(self, x: torch.Tensor, zhat: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:
         """Barrier value ``()`` of one pair: ``x`` ``(n,)``, ``zhat`` ``(n,)``, ``margin`` ``()``."""

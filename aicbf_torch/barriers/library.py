@@ -125,10 +125,10 @@ class PositionHOCBF(Barrier):
     :func:`aicbf_torch.barriers.lie.barrier_rows`.
 
     Second derivative of the estimate: ``psi1`` contains ``zhat'`` (the observer's own rate), so
-    its derivative needs ``zhat''``. Unless the caller passes ``zhat_ddot``, the default is the
-    observer's estimated acceleration: ``zhat''[position] := zhat'[velocity]`` (the derivative of
-    the position rate ``~ vhat``), and ``zhat''[velocity] := 0`` (which this barrier does not use).
-    The margin's second derivative is taken as zero.
+    its derivative needs ``zhat''`` and ``margin''``. The simulator passes the exact ``zhat''``
+    through the observer's field and the margin's sampled derivatives; a direct caller that passes
+    no ``zhat_ddot`` gets :meth:`default_zhat_ddot` (``zhat''[position] := zhat'[velocity]``, an
+    approximation that ignores the observer's own dynamics) and ``margin'' = 0``.
     """
 
     name = "position_hocbf"
@@ -154,6 +154,7 @@ class PositionHOCBF(Barrier):
             raise ConfigError(f"position_indices {position_indices} and velocity_indices {velocity_indices} overlap")
         self.position_indices = tuple(int(i) for i in position_indices)
         self.velocity_indices = tuple(int(i) for i in velocity_indices)
+        self.error_indices = self.position_indices  # the estimation error this barrier reads
         self.norm_eps = float(norm_eps)
 
     def h(self, x: torch.Tensor, zhat: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:
@@ -176,7 +177,7 @@ class PositionHOCBF(Barrier):
         margin: torch.Tensor,
         margin_dot: torch.Tensor,
     ) -> tuple[torch.Tensor, ...] | None:
-        """Closed-form ``(dpsi/dx, dpsi/dzhat, dpsi/dzhat', dpsi/dmargin, psi, h)`` of the HOCBF row.
+        """Closed-form ``(dpsi/dx, dpsi/dzhat, dpsi/dzhat', dpsi/dmargin, dpsi/dmargin', psi, h)`` of the HOCBF row.
 
         With ``d = p - phat``, ``nu = d / |d|`` and ``r = f(x)[pos] - zhat'[pos]``:
         ``psi = nu . r - margin' + alpha1(h)``; ``dnu/dd = (I - nu nu^T) / |d|`` (``I / eps`` on
@@ -207,7 +208,7 @@ class PositionHOCBF(Barrier):
         pz = -t
         pzd = -torch.matmul(nu, E)
         pm = -slope if isinstance(slope, torch.Tensor) else torch.full_like(h, -slope)
-        return px, pz, pzd, pm, psi, h
+        return px, pz, pzd, pm, torch.full_like(h, -1.0), psi, h
 
     def _selection(self, like: torch.Tensor) -> tuple[slice | list[int], torch.Tensor]:
         """Position indexer (a slice when contiguous) and the ``(k, n)`` placement matrix, cached."""

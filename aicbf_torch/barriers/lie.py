@@ -15,10 +15,12 @@ inputs, where ``Lg_h = 0``): the row is a high-order (exponential) CBF on
     psi1(x, zhat, zhat', margin, margin') = dh/dx . f(x) + dh/dzhat . zhat' + dh/dmargin margin'
                                             + alpha1(h)
 
-namely ``Lf_psi1 + Lg_psi1 u + LF_psi1 + dpsi1/dmargin margin' + a(psi1) >= 0`` with
-``LF_psi1 = dpsi1/dzhat . zhat' + dpsi1/dzhat' . zhat''``. The Hessian terms come from autograd
-through ``psi1``, which needs ``f`` as a function (``f_fn``), not only its value. ``zhat''``
-defaults to ``barrier.default_zhat_ddot(zhat')``; the margin's second derivative is zero.
+namely ``Lf_psi1 + Lg_psi1 u + LF_psi1 + dpsi1/dmargin margin' + dpsi1/dmargin' margin'' + a(psi1)
+>= 0`` with ``LF_psi1 = dpsi1/dzhat . zhat' + dpsi1/dzhat' . zhat''``: the total time derivative of
+everything ``psi1`` reads. The Hessian terms come from autograd through ``psi1``, which needs ``f`` as
+a function (``f_fn``), not only its value. ``zhat''`` defaults to ``barrier.default_zhat_ddot(zhat')``
+and ``margin''`` to zero; the simulator passes both (the observer's own ``zhat''`` through its field
+and the margin's sampled second difference, see :mod:`aicbf_torch.sim.signals`).
 """
 
 from __future__ import annotations
@@ -46,7 +48,8 @@ class BarrierRows:
         Lf_h: ``(B, N)`` drift Lie derivative of the row's function.
         Lg_h: ``(B, N, m)`` input Lie derivative.
         LF_h: ``(B, N)`` rate along the observer's ``zhat'`` (and ``zhat''`` for degree 2).
-        margin_term: ``(B, N)`` ``d(.)/dmargin * margin_dot`` (zero when the margin rate is off).
+        margin_term: ``(B, N)`` ``d(.)/dmargin * margin_dot`` (+ ``dpsi1/dmargin' * margin_ddot`` for
+            degree 2; zero when the margin rate is off).
         class_k_term: ``(B, N)`` ``a(h)`` (``a(psi1)`` for degree 2).
         psi: ``(B, N)`` ``psi1`` for a relative-degree-2 barrier, else ``None``.
     """
@@ -92,6 +95,7 @@ def _validate(
     margin: torch.Tensor,
     margin_dot: torch.Tensor | None,
     zhat_ddot: torch.Tensor | None,
+    margin_ddot: torch.Tensor | None = None,
 ) -> None:
     check_tensor("x", x)
     if x.ndim != 2:
@@ -111,6 +115,9 @@ def _validate(
     if margin_dot is not None:
         check_shape("margin_dot", check_tensor("margin_dot", margin_dot), (b, big_n), "(B, N)")
         named.append(("margin_dot", margin_dot))
+    if margin_ddot is not None:
+        check_shape("margin_ddot", check_tensor("margin_ddot", margin_ddot), (b, big_n), "(B, N)")
+        named.append(("margin_ddot", margin_ddot))
     if zhat_ddot is not None:
         check_shape("zhat_ddot", check_tensor("zhat_ddot", zhat_ddot), (b, big_n, n), "(B, N, n)")
         named.append(("zhat_ddot", zhat_ddot))
@@ -138,6 +145,7 @@ def barrier_rows(
     zhat_ddot: torch.Tensor | None = None,
     validate: bool = True,
     f_jacobian: Callable[[torch.Tensor], torch.Tensor | None] | None = None,
+    margin_ddot: torch.Tensor | None = None,
 ) -> BarrierRows:
     """All terms of the barrier rows for a batch of scenarios (see the module docstring).
 
@@ -158,6 +166,8 @@ def barrier_rows(
         validate: check shapes and finiteness (raises :class:`ShapeError`, :class:`MeasurementError`).
         f_jacobian: ``x (B, n) -> df/dx (B, n, n)`` (or ``None``); with it a relative-degree-2
             barrier that has a closed-form ``psi_terms`` skips autograd.
+        margin_ddot: the margins' second derivatives ``(B, N)`` for a relative-degree-2 barrier
+            (``psi1`` reads ``margin'``); zero when omitted. Used only with ``margin_dot``.
 
     Returns:
         the :class:`BarrierRows`; dtype and device follow ``x``.
@@ -165,7 +175,7 @@ def barrier_rows(
     barrier = as_barrier(barrier)
     class_k = class_k or LinearClassK(1.0)
     if validate:
-        _validate(x, f, g, zhat, zhat_dot, margin, margin_dot, zhat_ddot)
+        _validate(x, f, g, zhat, zhat_dot, margin, margin_dot, zhat_ddot, margin_ddot)
     batch, big_n, m = x.shape[0], zhat.shape[1], g.shape[-1]
     if not barrier.produces_rows or big_n == 0:
         return BarrierRows.empty(batch, m, x)
@@ -203,14 +213,19 @@ def barrier_rows(
         if jac is not None:
             terms = psi_terms(x, f, jac, zhat, zhat_dot, margin, md)
     if terms is not None:
-        px, pz, pzd, pm, psi, h = terms
+        px, pz, pzd, pm, pmd, psi, h = terms
     else:
-        per_pair = grad_and_value(psi1, argnums=(0, 1, 2, 3), has_aux=True)
+        per_pair = grad_and_value(psi1, argnums=(0, 1, 2, 3, 4), has_aux=True)
         mapped = vmap(vmap(per_pair, in_dims=(None, 0, 0, 0, 0)))
-        (px, pz, pzd, pm), (psi, h) = mapped(x, zhat, zhat_dot, margin, md)
-    # px, pz, pzd (B, N, n); pm, psi, h (B, N)
+        (px, pz, pzd, pm, pmd), (psi, h) = mapped(x, zhat, zhat_dot, margin, md)
+    # px, pz, pzd (B, N, n); pm, pmd, psi, h (B, N)
     lf = torch.matmul(px, f.unsqueeze(-1)).squeeze(-1)  # (B, N)
     lg = torch.matmul(px, g)  # (B, N, m)
     lF = (pz * zhat_dot).sum(-1) + (pzd * zdd).sum(-1)  # (B, N)
-    mterm = pm * md if margin_dot is not None else torch.zeros_like(h)
+    if margin_dot is None:
+        mterm = torch.zeros_like(h)
+    elif margin_ddot is None:
+        mterm = pm * md
+    else:
+        mterm = pm * md + pmd * margin_ddot
     return BarrierRows(h, lf, lg, lF, mterm, class_k(psi), psi=psi)

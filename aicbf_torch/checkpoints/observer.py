@@ -7,7 +7,8 @@ JSON sections
 ``architecture``  ``approximator.architecture()`` (network name, width, depth, activation, ...);
                   for a user module also its parameter names and per-agent shapes
 ``dims``          ``{"batch": B, "n_agents": N, "state_dim": n, "output_dim": p}``
-``system``        ``{"A": (n, n), "C": (p, n), "H": (n, p)}`` as nested lists
+``system``        ``{"A": (n, n), "C": (p, n), "H": (n, p)}`` as nested lists and ``reference`` (where the
+                  linear model is centred, see :class:`ObserverBank`; ``origin`` when absent)
 ``law``           the learning law and its hyperparameters, or ``null``
 ``provenance``    scenario, seed, steps, final metrics, package/torch versions, git commit, time
 
@@ -233,7 +234,8 @@ def save_observer(
     sections = {
         "architecture": _architecture(bank.approximator),
         "dims": {"batch": B, "n_agents": N, "state_dim": bank.state_dim, "output_dim": bank.output_dim},
-        "system": {key: getattr(bank, key).detach().cpu().double().tolist() for key in ("A", "C", "H")},
+        "system": {**{key: getattr(bank, key).detach().cpu().double().tolist() for key in ("A", "C", "H")},
+                   "reference": bank.reference},
         "law": law_to_dict(law_config),
         "provenance": prov,
     }
@@ -364,7 +366,8 @@ def _build_bank(tensors: dict[str, torch.Tensor], info: CheckpointInfo, module: 
             ) from None
     system = {key: tensors[key].detach().double().numpy() for key in ("A", "C", "H")}
     try:
-        return ObserverBank(system["A"], system["C"], approximator, H=system["H"])
+        return ObserverBank(system["A"], system["C"], approximator, H=system["H"],
+                            reference=str(info.system.get("reference", "origin")))
     except ValueError as exc:
         raise CheckpointError(f"checkpoint {info.path!r}: its A, C, H do not make a valid observer ({exc})") from None
 
@@ -478,6 +481,10 @@ def architecture_mismatches(info: CheckpointInfo, bank: ObserverBank) -> list[st
         elif not torch.allclose(stored, have, rtol=1e-6, atol=1e-9):
             diff = float((stored - have).abs().max())
             problems.append(f"{key}: checkpoint {stored.tolist()}, module {have.tolist()} (max difference {diff:.3g})")
+    stored_ref = str(info.system.get("reference", "origin"))
+    if stored_ref != bank.reference:
+        problems.append(f"reference: checkpoint {stored_ref!r}, module {bank.reference!r} (the weights learned a "
+                        "model centred elsewhere; retrain, or set observer.reference to match)")
     return problems
 
 

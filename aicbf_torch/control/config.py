@@ -17,6 +17,7 @@ from .fallback import FALLBACKS
 from .qp import check_solver
 
 ZHAT_DDOT_MODES = ("observer", "zero")
+NONFINITE_POLICIES = ("raise", "fallback")
 
 
 def _positive(name: str, value: object) -> None:
@@ -61,6 +62,9 @@ class ControllerConfig:
         zhat_ddot: ``observer`` (``zhat''[pos] = zhat'[vel]``) or ``zero`` for relative-degree-2 rows
             when the caller passes no ``zhat_ddot``.
         position_indices, velocity_indices: state layout (planar UAV: ``(0, 1)``, ``(2, 3)``).
+        on_nonfinite: what a barrier value or row holding NaN or Inf does: ``raise`` (stop the run with
+            an error naming the barrier) or ``fallback`` (apply the fallback input there, counted in
+            ``nonfinite_rows_steps`` and ``qp_failures``).
         active_tol: tolerance for reporting a row as active.
         solver_options: extra keyword options for the backend.
     """
@@ -86,6 +90,7 @@ class ControllerConfig:
     position_indices: tuple[int, ...] = (0, 1)
     velocity_indices: tuple[int, ...] = (2, 3)
     active_tol: float = 1e-6
+    on_nonfinite: str = "raise"
     solver_options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -131,6 +136,11 @@ class ControllerConfig:
         if self.zhat_ddot not in ZHAT_DDOT_MODES:
             raise ConfigError(
                 f"ControllerConfig.zhat_ddot = {self.zhat_ddot!r} is unknown; valid: {', '.join(ZHAT_DDOT_MODES)}"
+            )
+        if self.on_nonfinite not in NONFINITE_POLICIES:
+            raise ConfigError(
+                f"ControllerConfig.on_nonfinite = {self.on_nonfinite!r} is unknown; "
+                f"valid: {', '.join(NONFINITE_POLICIES)}"
             )
         if not isinstance(self.margin_rate, bool):
             raise ConfigError(f"ControllerConfig.margin_rate must be True or False, got {self.margin_rate!r}")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -23,12 +24,15 @@ from ..barriers.lie import BarrierRows, barrier_rows
 from ..barriers.margin import estimation_margin, estimation_margin_rate
 from ..barriers.validation import check_all_finite, check_finite, check_shape, check_tensor
 from ..dynamics.base import ControlAffine
-from ..exceptions import ConfigError, ShapeError
+from ..exceptions import ConfigError, MeasurementError, ShapeError
 from .clf import CLF, CLFS, CLFTerms
 from .config import ControllerConfig
 from .fallback import FallbackPolicy
 from .nominal import NominalController
 from .qp import CbfClfQP, QPResult, QPStatus
+
+if TYPE_CHECKING:
+    from ..sim.signals import BarrierSignals
 
 
 @dataclass
@@ -39,13 +43,17 @@ class ControllerCounters:
         steps: calls of :meth:`SafetyController.step`.
         scenario_steps: scenario-steps solved.
         cbf_relaxed_steps: scenario-steps where the hard QP failed and the slack QP was used.
-        qp_failures: scenario-steps where the slack QP failed too and the fallback was applied.
+        qp_failures: scenario-steps where the slack QP failed too and the fallback was applied
+            (including the ``nonfinite_rows_steps``).
+        nonfinite_rows_steps: scenario-steps whose barrier rows held NaN or Inf, where the fallback was
+            applied (``on_nonfinite = "fallback"``).
     """
 
     steps: int = 0
     scenario_steps: int = 0
     cbf_relaxed_steps: int = 0
     qp_failures: int = 0
+    nonfinite_rows_steps: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -122,6 +130,7 @@ class SafetyController:
         )
         self.counters = ControllerCounters()
         self._warned: set[QPStatus] = set()
+        self.last_rows: BarrierRows | None = None
         self._check_input_acts_on_barrier()
 
     def _check_input_acts_on_barrier(self, probes: int = 16) -> None:
@@ -232,15 +241,28 @@ class SafetyController:
                 "ControllerConfig.margin_rate is on but no ytilde_dot was given; pass the observer's "
                 "ytilde' estimate or set margin_rate=False"
             )
-        x, zhat, zhat_dot, ytilde = x.detach(), zhat.detach(), zhat_dot.detach(), ytilde.detach()
-        f, g = self.dynamics.f(x), self.dynamics.g(x)  # (B, n), (B, n, m)
-        check_all_finite([("f(x)", f), ("g(x)", g)])
+        ytilde = ytilde.detach()
         margin = estimation_margin(ytilde, cfg.gamma)  # (B, N)
         margin_dot = None
         if cfg.margin_rate and ytilde_dot is not None:
             margin_dot = estimation_margin_rate(ytilde, ytilde_dot.detach(), cfg.gamma)  # (B, N)
         if zhat_ddot is None and cfg.zhat_ddot == "zero":
             zhat_ddot = torch.zeros_like(zhat_dot)
+        return self._rows(x.detach(), zhat.detach(), zhat_dot.detach(),
+                          None if zhat_ddot is None else zhat_ddot.detach(), margin, margin_dot, None)
+
+    def _rows(
+        self,
+        x: torch.Tensor,
+        zhat: torch.Tensor,
+        zhat_dot: torch.Tensor,
+        zhat_ddot: torch.Tensor | None,
+        margin: torch.Tensor,
+        margin_dot: torch.Tensor | None,
+        margin_ddot: torch.Tensor | None,
+    ) -> tuple[BarrierRows, CLFTerms, torch.Tensor, torch.Tensor]:
+        f, g = self.dynamics.f(x), self.dynamics.g(x)  # (B, n), (B, n, m)
+        check_all_finite([("f(x)", f), ("g(x)", g)])
         rows = barrier_rows(
             self.barrier,
             x,
@@ -252,9 +274,10 @@ class SafetyController:
             margin_dot,
             self.class_k,
             f_fn=self.dynamics.f,
-            zhat_ddot=None if zhat_ddot is None else zhat_ddot.detach(),
+            zhat_ddot=zhat_ddot,
             validate=False,
             f_jacobian=getattr(self.dynamics, "f_jacobian", None),
+            margin_ddot=margin_ddot,
         )
         return rows, self.clf(x, f, g), f, g
 
@@ -269,7 +292,11 @@ class SafetyController:
         zhat_ddot: torch.Tensor | None = None,
         u_nom: torch.Tensor | None = None,
     ) -> QPResult:
-        """Safe inputs for one control step.
+        """Safe inputs for one control step, from the estimates and output errors.
+
+        The margin ``|ytilde| / sqrt(gamma)`` and its rate ``ytilde . ytilde' / |ytilde|`` come from
+        ``ytilde`` and ``ytilde_dot``; the simulator instead passes every signal with its sampled or
+        exact derivatives through :meth:`step_signals`.
 
         Args:
             x: local states ``(B, n)``.
@@ -285,17 +312,30 @@ class SafetyController:
             the :class:`QPResult` (``u`` ``(B, m)`` on ``x``'s dtype and device), with ``V`` set.
 
         Raises:
-            MeasurementError: an input holds NaN or Inf.
+            MeasurementError: an input holds NaN or Inf, or the barrier's rows do (``on_nonfinite = "raise"``).
             ShapeError: an input has the wrong shape or dtype.
         """
         rows, clf_terms, _, _ = self.rows(x, zhat, zhat_dot, ytilde, ytilde_dot, zhat_ddot=zhat_ddot)
+        return self._solve(x.detach(), rows, clf_terms, u_nom)
+
+    def step_signals(self, x: torch.Tensor, signals: BarrierSignals, *, u_nom: torch.Tensor | None = None) -> QPResult:
+        """Safe inputs for one control step from prepared :class:`~aicbf_torch.sim.signals.BarrierSignals`
+        (states, margins and their derivatives; the simulator's call). Shapes as in :meth:`step`."""
+        s = signals
         x = x.detach()
+        rows, clf_terms, _, _ = self._rows(x, s.zhat, s.zhat_dot, s.zhat_ddot, s.margin, s.margin_dot, s.margin_ddot)
+        return self._solve(x, rows, clf_terms, u_nom)
+
+    def _solve(self, x: torch.Tensor, rows: BarrierRows, clf_terms: CLFTerms, u_nom: torch.Tensor | None) -> QPResult:
         if u_nom is None:
             u_nom = self.nominal(x)
         else:
             check_shape("u_nom", check_tensor("u_nom", u_nom), (x.shape[0], self.dynamics.input_dim), "(B, m)")
             check_finite("u_nom", u_nom)
         u_nom = u_nom.detach().to(x.dtype)
+        bad = self._nonfinite_rows(rows)  # (B,) bool or None
+        if bad is not None:
+            rows = _zero_rows(rows, bad)
         result = self.qp.solve(
             rows.Lg_h,
             rows.drift,
@@ -305,9 +345,47 @@ class SafetyController:
             fallback_u=lambda: self.fallback(x, u_nom),
             h=rows.h,
         )
+        if bad is not None:
+            self._apply_fallback(result, bad, x, u_nom)
         result.V = clf_terms.V.detach()
         self._record(result)
+        self.last_rows = rows
         return result
+
+    def _nonfinite_rows(self, rows: BarrierRows) -> torch.Tensor | None:
+        """``None`` when every row term is finite; else raise, or (``on_nonfinite = "fallback"``) the
+        ``(B,)`` mask of the scenarios whose rows hold NaN or Inf."""
+        if rows.num_rows == 0:
+            return None
+        B = rows.h.shape[0]
+        packed = torch.cat([rows.h, rows.drift, rows.Lg_h.reshape(B, -1)], dim=1)  # (B, .)
+        finite = torch.isfinite(packed).all(-1)  # (B,)
+        if bool(finite.all()):
+            return None
+        bad = ~finite
+        if self.config.on_nonfinite == "raise":
+            raise MeasurementError(
+                f"barrier {self.barrier!r} produced NaN or Inf in its value or rows in scenario(s) "
+                f"{bad.nonzero().flatten().tolist()} at controller step {self.counters.steps}; a row holding "
+                "NaN would be dropped by the solver. Fix the barrier (e.g. a norm at zero, a division), or set "
+                "controller.on_nonfinite='fallback' to apply the fallback input there (counted)"
+            )
+        return bad
+
+    def _apply_fallback(self, result: QPResult, bad: torch.Tensor, x: torch.Tensor, u_nom: torch.Tensor) -> None:
+        """Replace the inputs of the ``bad`` scenarios by the fallback and mark them ``failed_fallback``."""
+        fb = self.fallback(x, u_nom).to(result.u)
+        mask = bad.to(result.u.device)
+        result.u = torch.where(mask.unsqueeze(-1), fb, result.u)
+        result.found = result.found & ~mask
+        idx = bad.nonzero().flatten().tolist()
+        codes = result.codes if result.codes is not None else result.status_code.numpy().copy()
+        codes = codes.copy()
+        codes[idx] = int(QPStatus.FAILED_FALLBACK)
+        result.codes = codes
+        result.status = [QPStatus(int(c)) for c in codes]
+        self.counters.nonfinite_rows_steps += len(idx)
+        result.nonfinite = bad.cpu()
 
     def _record(self, result: QPResult) -> None:
         c = self.counters
@@ -334,3 +412,15 @@ class SafetyController:
                 RuntimeWarning,
                 stacklevel=3,
             )
+
+
+def _zero_rows(rows: BarrierRows, bad: torch.Tensor) -> BarrierRows:
+    """``rows`` with every term of the ``bad`` ``(B,)`` scenarios set to zero (their input is replaced)."""
+    keep = ~bad
+
+    def clean(t: torch.Tensor) -> torch.Tensor:
+        mask = keep.reshape(-1, *([1] * (t.ndim - 1)))
+        return torch.where(mask, t, torch.zeros((), dtype=t.dtype, device=t.device))
+
+    return BarrierRows(clean(rows.h), clean(rows.Lf_h), clean(rows.Lg_h), clean(rows.LF_h), clean(rows.margin_term),
+                       clean(rows.class_k_term), None if rows.psi is None else clean(rows.psi))

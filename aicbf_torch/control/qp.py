@@ -122,6 +122,9 @@ class QPResult:
         u_nom: nominal inputs ``(B, m)``.
         V: CLF values ``(B,)`` when the controller supplied them.
         solve_time: wall time in the QP backends, seconds.
+        codes: ``(B,)`` int64 :class:`QPStatus` values (numpy), when the backend set them.
+        nonfinite: ``(B,)`` bool, the barrier rows held NaN or Inf and the fallback was applied
+            (``None`` when every row was finite).
     """
 
     u: torch.Tensor
@@ -137,6 +140,7 @@ class QPResult:
     V: torch.Tensor | None = None
     solve_time: float = 0.0
     codes: np.ndarray | None = None
+    nonfinite: torch.Tensor | None = None
 
     @property
     def status_code(self) -> torch.Tensor:

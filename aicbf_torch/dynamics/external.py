@@ -20,7 +20,8 @@ class ExternalUAVs(AutonomousDynamics):
 
     Args:
         goals: ``(N, 2)`` or ``(B, N, 2)`` goal positions.
-        kp, kv, drag, swirl, maneuver_amp, maneuver_freq, maneuver_phase: scalars or ``(N,)``.
+        kp, kv, drag, swirl, maneuver_amp, maneuver_freq, maneuver_phase: scalars, ``(N,)``, or
+            ``(B, N)`` (one value per scenario and agent, a batch of distinct scenarios).
     """
 
     state_dim = 4
@@ -51,21 +52,32 @@ class ExternalUAVs(AutonomousDynamics):
             ("maneuver_freq", maneuver_freq),
             ("maneuver_phase", maneuver_phase),
         ):
-            t = torch.as_tensor(value, dtype=torch.float64).reshape(-1)
-            if t.numel() == 1:
-                t = t.expand(self.n_agents).clone()
-            if t.shape != (self.n_agents,):
-                raise ShapeError(f"{name} must be a scalar or have N = {self.n_agents} entries, got {t.numel()}")
+            t = torch.as_tensor(value, dtype=torch.float64)
+            if t.ndim == 2:
+                if t.shape[1] != self.n_agents:
+                    raise ShapeError(f"{name} of shape {tuple(t.shape)} must be (B, N) with N = {self.n_agents}")
+            else:
+                t = t.reshape(-1)
+                if t.numel() == 1:
+                    t = t.expand(self.n_agents).clone()
+                if t.shape != (self.n_agents,):
+                    raise ShapeError(f"{name} must be a scalar or have N = {self.n_agents} entries, got {t.numel()}")
             if name in ("kv", "drag") and bool((t < 0).any()):
                 raise ConfigError(f"{name} must be >= 0")
             self.register_buffer(name, t)
+
+    @property
+    def per_scenario(self) -> bool:
+        """Whether any gain holds one value per scenario, ``(B, N)``."""
+        return any(self._buffers[name].ndim == 2 for name in
+                   ("kp", "kv", "drag", "swirl", "maneuver_amp", "maneuver_freq", "maneuver_phase"))
 
     @property
     def time_varying(self) -> bool:
         return self._coefficients()[0]
 
     def _coefficients(self) -> tuple[bool, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(time_varying, M (N, 2, 2), kv (N, 1), drag (N, 1))``, kept until a buffer changes.
+        """``(time_varying, M (..., N, 2, 2), kv (..., N, 1), drag (..., N, 1))``, kept until a buffer changes.
 
         ``d @ M[i] = -kp_i d + swirl_i J d`` (``J d = [-d_y, d_x]``), so the linear part of the
         acceleration is one batched product.
@@ -76,8 +88,10 @@ class ExternalUAVs(AutonomousDynamics):
         cache = self.__dict__.get("_coef_cache")
         if cache is None or cache[0] != key:
             kp, kv, drag, swirl, amp = bufs
-            M = torch.stack([torch.stack([-kp, swirl], -1), torch.stack([-swirl, -kp], -1)], -2)  # (N, 2, 2)
-            cache = (key, bufs, bool((amp != 0).any()), M, kv[:, None], drag[:, None])
+            shape = torch.broadcast_shapes(kp.shape, swirl.shape)
+            kp_, swirl_ = kp.expand(shape), swirl.expand(shape)
+            M = torch.stack([torch.stack([-kp_, swirl_], -1), torch.stack([-swirl_, -kp_], -1)], -2)  # (..., N, 2, 2)
+            cache = (key, bufs, bool((amp != 0).any()), M, kv[..., None], drag[..., None])
             self.__dict__["_coef_cache"] = cache
         return cache[2], cache[3], cache[4], cache[5]
 
@@ -91,8 +105,8 @@ class ExternalUAVs(AutonomousDynamics):
         # -kp d + swirl J d - (kv + drag |v|) v
         acc = torch.addcmul(torch.matmul(d.unsqueeze(-2), M).squeeze(-2), v, torch.addcmul(kv, drag, speed), value=-1.0)
         if time_varying:
-            angle = self.maneuver_freq * torch.as_tensor(t, dtype=z.dtype) + self.maneuver_phase  # (N,)
-            acc = acc + self.maneuver_amp[:, None] * torch.stack([angle.sin(), angle.cos()], dim=-1)
+            angle = self.maneuver_freq * torch.as_tensor(t, dtype=z.dtype) + self.maneuver_phase  # (N,) or (B, N)
+            acc = acc + self.maneuver_amp[..., None] * torch.stack([angle.sin(), angle.cos()], dim=-1)
         return torch.cat([v, acc], dim=-1)  # (B, N, 4)
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..exceptions import MeasurementError, ShapeError
+from ..exceptions import ConfigError, MeasurementError, ShapeError
 from .approximators import Approximator
 from .design import (
     as_matrix,
@@ -17,6 +17,8 @@ from .design import (
     place_observer_gain,
     warn_if_output_hides_states,
 )
+
+MODEL_REFERENCES = ("origin", "initial_estimate")
 
 
 class ObserverBank(nn.Module):
@@ -31,8 +33,15 @@ class ObserverBank(nn.Module):
         H: ``(n, p)`` observer gain with ``A - H C`` Hurwitz; or give ``poles`` instead.
         poles: ``n`` eigenvalues for ``A - H C`` (pole placement) when ``H`` is not given.
         zhat0: initial estimates ``(B, N, n)``; zeros when omitted.
+        reference: where the linear model ``A`` is centred. ``"origin"`` (the paper's
+            ``zhat' = A zhat + ...``) or ``"initial_estimate"``: ``zhat' = A (zhat - zhat0) + ...`` with
+            ``zhat0`` the estimate set by :meth:`reset`. Eq. (3) splits the unknown field as
+            ``A z + F`` with ``A`` a design choice; centring it at the initial estimate leaves the
+            network to learn the agent's motion instead of ``-A z`` (with the paper's ``A`` and agents
+            near ``(10, 5)`` the untrained origin-centred observer predicts speeds near 100 m/s).
 
-    Buffers: ``A, C, H, A_c = A - H C, C_pinv (n, p)``, ``zhat (B, N, n)``.
+    Buffers: ``A, C, H, A_c = A - H C, C_pinv (n, p)``, ``zhat (B, N, n)``; ``model_offset (B, N, n)``
+    ``= -A zref`` (not saved in checkpoints: it is set anew by every :meth:`reset`).
     """
 
     def __init__(
@@ -43,8 +52,12 @@ class ObserverBank(nn.Module):
         H: object | None = None,
         poles: object | None = None,
         zhat0: torch.Tensor | None = None,
+        reference: str = "origin",
     ) -> None:
         super().__init__()
+        if reference not in MODEL_REFERENCES:
+            raise ConfigError(f"reference {reference!r} is unknown; valid: {', '.join(MODEL_REFERENCES)}")
+        self.reference = reference
         A_np, C_np = as_matrix("A", A), as_matrix("C", C)
         check_system_shapes(A_np, C_np)
         check_hurwitz("A", A_np)
@@ -74,12 +87,15 @@ class ObserverBank(nn.Module):
         ):
             self.register_buffer(name, torch.as_tensor(value, dtype=torch.float64))
         self.register_buffer("zhat", torch.zeros(self.batch, self.n_agents, n, dtype=torch.float64))
+        self.register_buffer("model_offset", torch.zeros(self.batch, self.n_agents, n, dtype=torch.float64),
+                             persistent=False)
         if zhat0 is not None:
             self.reset(zhat0)
 
     # -- state -------------------------------------------------------------------------------
     def reset(self, zhat0: torch.Tensor) -> None:
-        """Set the estimates to ``zhat0`` (broadcast to ``(B, N, n)``)."""
+        """Set the estimates to ``zhat0`` (broadcast to ``(B, N, n)``); with ``reference="initial_estimate"``
+        the linear model is centred there."""
         zhat0 = torch.as_tensor(zhat0, dtype=self.zhat.dtype, device=self.zhat.device)
         try:
             value = zhat0.expand_as(self.zhat)
@@ -89,13 +105,17 @@ class ObserverBank(nn.Module):
             ) from None
         self.check_finite("zhat0", value)
         self.zhat.copy_(value)
+        if self.reference == "initial_estimate":
+            self.model_offset.copy_(-(value @ self.A.T))
 
     # -- model -------------------------------------------------------------------------------
     def rates(self, zhat: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Observer vector field ``zhat'`` ``(B, N, n)`` for estimates ``zhat`` and outputs ``y (B, N, p)``."""
         n, p = self.state_dim, self.output_dim
-        # A zhat + H (y - C zhat) = A_c zhat + H y, as two fused multiply-adds on (B N, .) rows
+        # A (zhat - zref) + H (y - C zhat) = A_c zhat + H y - A zref, as two fused multiply-adds on (B N, .) rows
         out = self.approximator(zhat).reshape(-1, n)  # (B N, n)
+        if self.reference != "origin":
+            out = out + self.model_offset.reshape(-1, n)
         out = torch.addmm(out, zhat.reshape(-1, n), self.A_c.T)
         out = torch.addmm(out, y.reshape(-1, p), self.H.T)
         return out.reshape(zhat.shape)

@@ -30,7 +30,9 @@ class ObserverConfig:
 
     ``network`` is a registered name (``linear_in_w`` — the paper's — or ``mlp``); a user
     ``nn.Module`` is passed to :meth:`build` instead. ``H`` or ``poles`` gives the gain; with
-    neither, ``DEFAULT_POLES`` are placed.
+    neither, ``DEFAULT_POLES`` are placed. ``reference`` centres the linear model ``A`` at the origin
+    (the paper) or at the initial estimate (the scenarios; see :class:`ObserverBank`). ``seed``
+    draws the random features.
     """
 
     A: list[list[float]] = field(default_factory=lambda: [row[:] for row in PAPER_A])
@@ -45,6 +47,7 @@ class ObserverConfig:
     input_offset: list[float] | None = None
     input_scale: list[float] | None = None
     seed: int = 0
+    reference: str = "origin"
 
     def network_options(self) -> dict:
         options: dict = dict(
@@ -80,7 +83,8 @@ class ObserverConfig:
         options = {} if module is not None else self.network_options()
         approximator = build_approximator(network, batch, n_agents, n, **options)
         poles = self.poles if (self.poles is not None or self.H is not None) else DEFAULT_POLES
-        bank = ObserverBank(self.A, self.C, approximator, H=self.H, poles=None if self.H is not None else poles)
+        bank = ObserverBank(self.A, self.C, approximator, H=self.H, poles=None if self.H is not None else poles,
+                            reference=self.reference)
         bank = bank.to(dtype=dtype, device=device)
         if zhat0 is not None:
             bank.reset(zhat0)

@@ -1,9 +1,24 @@
 """Scenarios: the config dataclasses and the registry of shipped scenarios."""
 
-from .config import MODES, ExternalConfig, ScenarioConfig, parse_value
-from .library import SCENARIOS, fig11, get_scenario, paper, paper_same_goal, paper_static, random_scenario
+from .config import MODES, PAPER_MODES, ExternalConfig, ScenarioConfig, parse_value
+from .library import (
+    FAMILIES,
+    MIN_GOAL_CLEARANCE,
+    SCENARIOS,
+    family_of,
+    fig11,
+    get_scenario,
+    paper,
+    paper_same_goal,
+    paper_static,
+    random_scenario,
+)
 
 __all__ = [
+    "FAMILIES",
+    "MIN_GOAL_CLEARANCE",
+    "PAPER_MODES",
+    "family_of",
     "MODES",
     "SCENARIOS",
     "ExternalConfig",

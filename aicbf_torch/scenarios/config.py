@@ -16,7 +16,11 @@ from ..exceptions import ConfigError
 from ..observers.bank import ObserverBank
 from ..observers.config import LawConfig, ObserverConfig
 
-MODES = ("none", "cbf", "aicbf")
+MODES = ("none", "cbf", "aicbf", "oracle")
+"""``none``: nominal control only; ``cbf``: the barrier on the estimates without margin; ``aicbf``: with the
+estimation margin; ``oracle``: the barrier on the true external states and dynamics (no estimation)."""
+PAPER_MODES = ("none", "cbf", "aicbf")
+"""The three modes of the paper's Fig. 11."""
 
 
 @dataclass
@@ -46,10 +50,13 @@ class ScenarioConfig:
     """Everything a closed-loop run needs; :func:`aicbf_torch.sim.simulate` runs it.
 
     ``mode`` selects the barrier of the paper's Fig. 11 (``none``: nominal control only,
-    ``cbf``: barrier on the estimates without margin, ``aicbf``: with the estimation margin) and
-    overrides ``controller.barrier`` when that is one of the three; another barrier (e.g.
-    ``position_hocbf`` or a user barrier) is used as is in ``aicbf`` mode, with its margin set to
-    zero in ``cbf`` mode (:attr:`drops_margin`) and not at all in ``none`` mode.
+    ``cbf``: barrier on the estimates without margin, ``aicbf``: with the estimation margin) or
+    ``oracle`` (the barrier on the true external states and dynamics, margin zero: what no estimator
+    can beat), and overrides ``controller.barrier`` when that is one of the paper's three; another
+    barrier (e.g. ``position_hocbf`` or a user barrier) is used as is in ``aicbf`` mode, with its
+    margin set to zero in ``cbf`` and ``oracle`` modes (:attr:`drops_margin`) and not at all in
+    ``none`` mode. ``seed`` draws the random scenario families' geometry and the batch jitter;
+    ``observer.seed`` draws the observers' random features.
     ``safety_radius`` is the true position distance below which the simulator counts a collision.
     ``batch`` runs that many copies; with ``batch_jitter > 0`` each copy's external starts are
     shifted by seeded uniform noise of that size (copy 0 unshifted).
@@ -115,25 +122,31 @@ class ScenarioConfig:
         return {"float32": torch.float32, "float64": torch.float64}[self.dtype]
 
     def build_observers(self, zhat0: torch.Tensor | None = None, module: nn.Module | None = None) -> ObserverBank:
-        """The scenario's observer bank (``batch`` x agents, its dtype and device, features seeded by ``seed``).
+        """The scenario's observer bank (``batch`` x agents, its dtype and device; features from ``observer.seed``).
 
         ``module``: a user network ``(..., n) -> (..., n)`` replacing ``observer.network``.
         """
-        observer = dataclasses.replace(self.observer, seed=self.seed)
-        return observer.build(self.batch, self.n_agents, zhat0=zhat0, dtype=self.torch_dtype,
+        return self.observer.build(self.batch, self.n_agents, zhat0=zhat0, dtype=self.torch_dtype,
                               device=self.device, module=module)
 
     def controller_config(self) -> ControllerConfig:
         """The controller settings with the barrier the mode selects."""
         barrier = self.controller.barrier
-        if barrier in MODES or self.mode == "none":
-            barrier = self.mode
+        if barrier in PAPER_MODES or self.mode == "none":
+            barrier = "cbf" if self.mode == "oracle" else self.mode
         return dataclasses.replace(self.controller, barrier=barrier)
 
     @property
+    def safety_barrier_name(self) -> str:
+        """The barrier that judges safety on the true states in every mode: the configured one, or the
+        paper's full-state barrier (``aicbf``, margin zero) when the configuration names a mode."""
+        barrier = self.controller.barrier
+        return "aicbf" if barrier in PAPER_MODES else barrier
+
+    @property
     def drops_margin(self) -> bool:
-        """``cbf`` mode with a barrier other than the paper's: the controller gets a zero margin."""
-        return self.mode == "cbf" and self.controller.barrier not in MODES
+        """``cbf`` or ``oracle`` mode: the controller's barrier gets a zero margin."""
+        return self.mode in ("cbf", "oracle")
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self), default=_json_default))

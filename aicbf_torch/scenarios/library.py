@@ -26,6 +26,8 @@ PAPER_SWIRL = [0.15, -0.1, 0.1, -0.15]
 # The scenarios' barrier: the paper's margin on a position-only barrier of relative degree 2 [choice]
 # (the paper's full-state norm, barrier "aicbf", does not keep positions apart; docs/paper-mapping.md).
 DEFAULT_BARRIER = "position_hocbf"
+# The observers' linear model is centred at their initial estimates [choice] (docs/paper-mapping.md).
+OBSERVER_REFERENCE = "initial_estimate"
 # The observers' input normalisation for the paper's arena (x in [8, 14], y in [3, 10]).
 ARENA_OFFSET = [11.0, 6.5, 0.0, 0.0]
 ARENA_SCALE = [3.0, 3.5, 1.5, 1.5]
@@ -36,6 +38,7 @@ def _observer(full_output: bool) -> ObserverConfig:
         C=[row[:] for row in (FULL_STATE_C if full_output else POSITIONS_C)],
         input_offset=ARENA_OFFSET[:],
         input_scale=ARENA_SCALE[:],
+        reference=OBSERVER_REFERENCE,
     )
 
 
@@ -95,22 +98,42 @@ def fig11(full_output: bool = False) -> ScenarioConfig:
     return cfg
 
 
-def random_scenario(n_agents: int = 4, seed: int = 0, full_output: bool = False) -> ScenarioConfig:
-    """``n_agents`` external UAVs with seeded random starts and goals around the local path."""
+MIN_GOAL_CLEARANCE = 1.5
+"""Every external goal of the random families lies at least this far [m] from the local destination, so
+no external UAV parks where the local one must arrive."""
+ARENA_LOW, ARENA_HIGH = [8.0, 3.0], [14.0, 10.0]
+
+
+def random_scenario(n_agents: int = 4, seed: int = 0, full_output: bool = False,
+                    maneuver: bool = False) -> ScenarioConfig:
+    """``n_agents`` external UAVs with seeded random starts, goals and swirl around the local path.
+
+    Starts lie in the paper's arena, more than 1.2 m from the local start and 0.6 m from each
+    other; goals at least :data:`MIN_GOAL_CLEARANCE` from the local destination. With ``maneuver``
+    each UAV also flies a seeded time-varying acceleration ``a(t)`` (amplitude 0.3-0.8 m/s^2,
+    frequency 0.5-2 rad/s, any phase) that no ``phi(z)`` can represent. The local UAV's start and
+    destination are the paper's.
+    """
     if int(n_agents) != n_agents or n_agents < 1:
         raise ConfigError(f"n_agents must be a positive integer, got {n_agents!r}")
-    rng = np.random.default_rng(seed)
+    if int(seed) != seed or seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    rng = np.random.default_rng(int(seed))
     cfg = paper(full_output)
-    cfg.name = f"random-{n_agents}" + ("/full-output" if full_output else "")
-    cfg.description = f"{n_agents} external UAVs with random starts and goals (seed {seed})"
-    cfg.seed = seed
+    family = "maneuver" if maneuver else "random"
+    cfg.name = f"{family}-{n_agents}" + ("/full-output" if full_output else "")
+    cfg.description = (f"{n_agents} external UAVs with random starts and goals"
+                       + (" and time-varying maneuvers" if maneuver else "") + f" (seed {seed})")
+    cfg.seed = int(seed)
     starts, goals = [], []
-    local_start = np.array(cfg.x0[:2])
+    local_start, local_goal = np.array(cfg.x0[:2]), np.array(cfg.x_goal[:2])
     while len(starts) < n_agents:
-        s = rng.uniform([8.0, 3.0], [14.0, 10.0])
+        s = rng.uniform(ARENA_LOW, ARENA_HIGH)
         if np.linalg.norm(s - local_start) > 1.2 and all(np.linalg.norm(s - np.array(o[:2])) > 0.6 for o in starts):
             starts.append([float(s[0]), float(s[1]), 0.0, 0.0])
-            g = rng.uniform([8.0, 3.0], [14.0, 10.0])
+            g = rng.uniform(ARENA_LOW, ARENA_HIGH)
+            while np.linalg.norm(g - local_goal) < MIN_GOAL_CLEARANCE:
+                g = rng.uniform(ARENA_LOW, ARENA_HIGH)
             goals.append([float(g[0]), float(g[1])])
     cfg.external = ExternalConfig(
         z0=starts,
@@ -118,7 +141,30 @@ def random_scenario(n_agents: int = 4, seed: int = 0, full_output: bool = False)
         swirl=rng.uniform(-0.15, 0.15, size=n_agents).round(4).tolist(),
         estimate_offset=[0.3, -0.3, 0.0, 0.0],
     )
+    if maneuver:
+        cfg.external.maneuver_amp = rng.uniform(0.3, 0.8, size=n_agents).round(4).tolist()
+        cfg.external.maneuver_freq = rng.uniform(0.5, 2.0, size=n_agents).round(4).tolist()
+        cfg.external.maneuver_phase = rng.uniform(0.0, 2 * np.pi, size=n_agents).round(4).tolist()
     return cfg
+
+
+FAMILIES = ("random", "maneuver")
+"""Seeded scenario families: ``random``/``maneuver`` (4 UAVs), ``random-N``/``maneuver-N``, each also
+``/full-output``; ``get_scenario(name, seed=S)`` draws seed ``S``."""
+
+
+def family_of(name: str) -> tuple[str, int, bool] | None:
+    """``(family, n_agents, full_output)`` of a family scenario name, or ``None`` for a fixed scenario."""
+    base, _, suffix = name.partition("/")
+    if suffix not in ("", "full-output"):
+        return None
+    for family in FAMILIES:
+        if base == family:
+            return family, 4, suffix == "full-output"
+        prefix = family + "-"
+        if base.startswith(prefix) and base[len(prefix):].isdigit() and int(base[len(prefix):]) >= 1:
+            return family, int(base[len(prefix):]), suffix == "full-output"
+    return None
 
 
 for _name, _factory in (
@@ -131,23 +177,29 @@ for _name, _factory in (
     SCENARIOS.add(_name + "/full-output", lambda f=_factory: f(True))
 SCENARIOS.add("random", lambda: random_scenario())
 SCENARIOS.add("random/full-output", lambda: random_scenario(full_output=True))
+SCENARIOS.add("maneuver", lambda: random_scenario(maneuver=True))
+SCENARIOS.add("maneuver/full-output", lambda: random_scenario(full_output=True, maneuver=True))
 
 
 def get_scenario(name: str, **overrides: object) -> ScenarioConfig:
     """A fresh config of scenario ``name``; ``overrides`` are dotted keys, e.g. ``{"law.alpha": 2.0}``.
 
-    ``random-N`` gives the random scenario with ``N`` agents.
+    ``random-N`` / ``maneuver-N`` give the seeded families with ``N`` agents; for a family,
+    ``seed=S`` draws its geometry from seed ``S`` (for a fixed scenario it only sets ``config.seed``).
     """
-    base, _, suffix = name.partition("/")
-    if base.startswith("random-") and base[7:].isdigit():
-        if suffix not in ("", "full-output"):
-            raise ConfigError(f"unknown output case {suffix!r}; use 'full-output' or nothing")
-        cfg = random_scenario(int(base[7:]), full_output=suffix == "full-output")
+    overrides = dict(overrides)
+    family = family_of(name)
+    if family is not None:
+        kind, n_agents, full_output = family
+        seed = overrides.pop("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+        cfg = random_scenario(n_agents, seed=seed, full_output=full_output, maneuver=kind == "maneuver")
     elif name in SCENARIOS:
         cfg = SCENARIOS.get(name)()
     else:
         raise UnknownNameError(
             f"unknown scenario {name!r}; valid scenarios: {', '.join(SCENARIOS.names())}, "
-            "and random-N[/full-output] for N random external UAVs"
+            "and random-N[/full-output], maneuver-N[/full-output] for N random external UAVs"
         )
-    return cfg.with_overrides(dict(overrides)) if overrides else cfg
+    return cfg.with_overrides(overrides) if overrides else cfg

@@ -17,13 +17,14 @@ from __future__ import annotations
 
 import inspect
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from ..barriers.base import Barrier, as_barrier
+from ..barriers.class_k import make_class_k
 from ..barriers.library import make_barrier
 from ..barriers.margin import estimation_margin
 from ..control.controller import SafetyController
@@ -31,16 +32,17 @@ from ..control.nominal import PDNominal
 from ..control.qp import QPStatus
 from ..dynamics.external import ExternalUAVs
 from ..dynamics.local import LOCAL_MODELS, PlanarUAV
-from ..exceptions import ShapeError
+from ..exceptions import ConfigError, ShapeError
 from ..laws.base import ObserverLaw
 from ..laws.derivatives import OutputDerivative
 from ..observers.approximators import LinearInW
 from ..observers.bank import ObserverBank
-from ..scenarios.config import MODES, ScenarioConfig
+from ..scenarios.config import ScenarioConfig
 from .integrators import INTEGRATORS
 from .metrics import RunningMetrics
 from .observer_run import observer_step
 from .record import SimulationRecord
+from .signals import SignalSource
 
 
 @dataclass
@@ -59,6 +61,7 @@ class Simulation:
     z0: torch.Tensor  # (B, N, n)
     x_goal: torch.Tensor  # (B, n)
     drop_margin: bool = False
+    configs: list[ScenarioConfig] | None = None  # per-scenario configs of a batch of distinct scenarios
 
     def run(self, progress: bool = False) -> SimulationResult:
         return run_simulation(self, progress=progress)
@@ -87,6 +90,7 @@ def build_simulation(
     network: nn.Module | None = None,
     barrier: Barrier | Callable[..., torch.Tensor] | None = None,
     bank: ObserverBank | None = None,
+    scenarios: Sequence[ScenarioConfig] | None = None,
 ) -> Simulation:
     """Build every part of ``config``'s run.
 
@@ -96,28 +100,33 @@ def build_simulation(
             configured one in ``aicbf`` and ``cbf`` modes; ``h_true`` then uses it too, margin 0.
         bank: a ready observer bank (e.g. loaded from a checkpoint) whose weights warm-start the
             run; its estimates are reset to the scenario's initial estimates.
+        scenarios: a batch of distinct scenarios (see :func:`batch_scenarios`), one per batch entry,
+            that differ from ``config`` only in their geometry and external dynamics.
     """
+    if scenarios is not None:
+        config = batch_scenarios(scenarios)
     dtype, device = config.torch_dtype, torch.device(config.device)
     B, N = config.batch, config.n_agents
     ext_cfg = config.external
     tensor = dict(dtype=dtype, device=device)
-    z0 = torch.as_tensor(ext_cfg.z0, **tensor).expand(B, N, 4).clone()
-    if config.batch_jitter > 0 and B > 1:
+    if scenarios is not None:
+        z0 = torch.stack([torch.as_tensor(s.external.z0, **tensor) for s in scenarios])  # (B, N, 4)
+        offsets = torch.stack([torch.as_tensor(s.external.estimate_offset, **tensor).expand(N, 4) for s in scenarios])
+        per = {name: torch.stack([torch.as_tensor(getattr(s.external, name), dtype=torch.float64).expand(N)
+                                  for s in scenarios]) for name in _EXTERNAL_GAINS}  # each (B, N)
+        goals = torch.stack([torch.as_tensor(s.external.goals, dtype=torch.float64) for s in scenarios])  # (B, N, 2)
+    else:
+        z0 = torch.as_tensor(ext_cfg.z0, **tensor).expand(B, N, 4).clone()
+        offsets = torch.as_tensor(ext_cfg.estimate_offset, **tensor)
+        per = {name: getattr(ext_cfg, name) for name in _EXTERNAL_GAINS}
+        goals = ext_cfg.goals
+    if config.batch_jitter > 0 and B > 1 and scenarios is None:
         gen = torch.Generator().manual_seed(config.seed)
         noise = (torch.rand(B, N, 2, generator=gen, dtype=torch.float64) * 2 - 1) * config.batch_jitter
         noise[0] = 0.0
         z0[..., :2] += noise.to(**tensor)
-    external = ExternalUAVs(
-        goals=ext_cfg.goals,
-        kp=ext_cfg.kp,
-        kv=ext_cfg.kv,
-        drag=ext_cfg.drag,
-        swirl=ext_cfg.swirl,
-        maneuver_amp=ext_cfg.maneuver_amp,
-        maneuver_freq=ext_cfg.maneuver_freq,
-        maneuver_phase=ext_cfg.maneuver_phase,
-    ).to(**tensor)
-    zhat0 = z0 + torch.as_tensor(ext_cfg.estimate_offset, **tensor)
+    external = ExternalUAVs(goals=goals, **per).to(**tensor)
+    zhat0 = z0 + offsets
     if bank is None:
         bank = config.build_observers(zhat0=zhat0, module=network)
     else:
@@ -130,20 +139,25 @@ def build_simulation(
         bank.reset(zhat0)
     law, derivative = config.law.build(bank, config.dt)
     local = LOCAL_MODELS.get(config.local_model)().to(**tensor)
-    x0 = torch.as_tensor(config.x0, **tensor).expand(B, -1).clone()
-    x_goal = torch.as_tensor(config.x_goal, **tensor).expand(B, -1).clone()
-    nominal = PDNominal(x_goal[0], kp=config.nominal_kp, kv=config.nominal_kv).to(**tensor)
+    if scenarios is not None:
+        x0 = torch.stack([torch.as_tensor(s.x0, **tensor) for s in scenarios])  # (B, n)
+        x_goal = torch.stack([torch.as_tensor(s.x_goal, **tensor) for s in scenarios])  # (B, n)
+    else:
+        x0 = torch.as_tensor(config.x0, **tensor).expand(B, -1).clone()
+        x_goal = torch.as_tensor(config.x_goal, **tensor).expand(B, -1).clone()
+    distinct_goals = scenarios is not None and bool((x_goal != x_goal[:1]).any())
+    nominal = PDNominal(x_goal if distinct_goals else x_goal[0], kp=config.nominal_kp,
+                        kv=config.nominal_kv).to(**tensor)
     controller_cfg = config.controller_config()
     use_user_barrier = barrier is not None and config.mode != "none"
     controller = SafetyController(local, nominal, controller_cfg, barrier=barrier if use_user_barrier else None)
     if barrier is not None:
         safety_barrier = as_barrier(barrier)
     else:
-        family = controller_cfg.barrier if controller_cfg.barrier not in MODES else "aicbf"
         safety_barrier = make_barrier(
-            family,
+            config.safety_barrier_name,
             r_min=controller_cfg.r_min,
-            alpha1=controller.barrier.alpha1,
+            alpha1=make_class_k(controller_cfg.hocbf_class_k, controller_cfg.hocbf_gain),
             position_indices=controller_cfg.position_indices,
             velocity_indices=controller_cfg.velocity_indices,
         )
@@ -159,8 +173,41 @@ def build_simulation(
         x0=x0,
         z0=z0,
         x_goal=x_goal,
-        drop_margin=config.drops_margin or (use_user_barrier and config.mode == "cbf"),
+        drop_margin=config.drops_margin,
+        configs=list(scenarios) if scenarios is not None else None,
     )
+
+
+_EXTERNAL_GAINS = ("kp", "kv", "drag", "swirl", "maneuver_amp", "maneuver_freq", "maneuver_phase")
+_PER_SCENARIO_KEYS = ("name", "description", "seed", "x0", "x_goal", "external", "batch")
+
+
+def batch_scenarios(scenarios: Sequence[ScenarioConfig]) -> ScenarioConfig:
+    """The config of one batched run of ``scenarios`` (``batch = len(scenarios)``): the first one's
+    settings, with each scenario's own starts, goals and external dynamics kept per batch entry.
+
+    Raises:
+        ConfigError: the list is empty, a scenario is itself batched, or two scenarios differ in a
+            setting other than ``name, description, seed, x0, x_goal, external`` (the one named).
+    """
+    scenarios = list(scenarios)
+    if not scenarios:
+        raise ConfigError("batch_scenarios needs at least one scenario")
+    first = scenarios[0]
+    reference = {k: v for k, v in first.to_dict().items() if k not in _PER_SCENARIO_KEYS}
+    for s in scenarios:
+        if s.batch != 1:
+            raise ConfigError(f"scenario {s.name!r} (seed {s.seed}) has batch = {s.batch}; batch distinct "
+                              "scenarios of batch 1 each")
+        if s.n_agents != first.n_agents:
+            raise ConfigError(f"scenario {s.name!r} has {s.n_agents} external agents, {first.name!r} has "
+                              f"{first.n_agents}; a batch needs the same number in every scenario")
+        other = {k: v for k, v in s.to_dict().items() if k not in _PER_SCENARIO_KEYS}
+        for key in reference:
+            if other[key] != reference[key]:
+                raise ConfigError(f"scenario {s.name!r} (seed {s.seed}) differs from {first.name!r} in {key!r}; "
+                                  "a batch of distinct scenarios may differ only in geometry and external dynamics")
+    return first.replace(batch=len(scenarios), batch_jitter=0.0)
 
 
 def _joint_field(
@@ -229,6 +276,8 @@ class _FusedField:
         c = torch.zeros(B, D, **opts)
         goal_acc = -torch.matmul(external.goals.unsqueeze(-2), M).squeeze(-2)  # (N, 2) or (B, N, 2)
         c[:, a:b].view(B, N, n)[..., 2:] = goal_acc.expand(B, N, 2)
+        if bank.reference != "origin":
+            c[:, b:] = bank.model_offset.reshape(B, N * n)
         self.c = c  # (B, D)
         self.B, self.N, self.n, self.a, self.b = B, N, n, a, b
         self.drag = drag if bool((drag != 0).any()) else None  # (N, 1)
@@ -257,6 +306,7 @@ class _FusedField:
             and local.state_dim == 4
             and local.input_dim == 2
             and type(external) is ExternalUAVs
+            and not external.per_scenario
             and type(bank).rates is ObserverBank.rates
             and isinstance(approx, LinearInW)
             and type(approx).forward is LinearInW.forward
@@ -338,6 +388,19 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
     steps = cfg.steps
     controller.reset()
     sim.derivative.reset()
+    needs_rates = sim.law is not None and controller.barrier.relative_degree == 2 and cfg.mode != "oracle"
+    learned_named = [(n, p) for n, p in bank.approximator.named_parameters() if p.requires_grad] if needs_rates else []
+    learned = [p for _, p in learned_named]
+    source = SignalSource(
+        mode=cfg.mode,
+        bank=bank,
+        external=external,
+        relative_degree=controller.barrier.relative_degree,
+        gamma=gamma,
+        dt=cfg.dt,
+        use_margin=not sim.drop_margin and controller.barrier.uses_margin,
+        margin_rate=controller.config.margin_rate,
+    )
     metrics = RunningMetrics(cfg.batch, cfg.n_agents, like=x, safety_radius=cfg.safety_radius)
     no_margin = x.new_zeros(cfg.batch, cfg.n_agents)  # (B, N), read only
     rec: dict[str, list[torch.Tensor]] = {k: [] for k in RECORDED_TENSORS}
@@ -349,34 +412,43 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
         from tqdm.auto import tqdm
 
         iterator = tqdm(iterator, desc=cfg.name, unit="step", leave=False)
+    error_entries = getattr(controller.barrier, "error_indices", None)
+    if error_entries is not None:
+        error_entries = list(error_entries)
+    per_scenario_nonfinite = torch.zeros(cfg.batch, dtype=torch.long)
     started = time.perf_counter()
     t = 0.0
     for k in iterator:
         y = z @ CT  # (B, N, p)
         z_dot = external(z, t)
+        before = [p.detach().clone() for p in learned] if learned else None
         law_result, y_dot = observer_step(bank, sim.law, sim.derivative, y, z_dot @ CT)
+        param_rates = ({name: (p.detach() - b) / cfg.dt for (name, p), b in zip(learned_named, before, strict=True)}
+                       if before is not None else None)
         zhat_dot = law_result.rates if law_result is not None and law_result.rates is not None else None
         if zhat_dot is None:
             zhat_dot = bank.rates(bank.zhat, y)  # (B, N, n)
         zhat = bank.zhat.clone()
         ytilde = y - zhat @ CT  # (B, N, p)
-        ytilde_dot = (y_dot - zhat_dot @ CT) if y_dot is not None else torch.zeros_like(ytilde)
-        if sim.drop_margin:
-            result = controller.step(x, zhat, zhat_dot, torch.zeros_like(ytilde), torch.zeros_like(ytilde))
-        else:
-            result = controller.step(x, zhat, zhat_dot, ytilde, ytilde_dot)
+        signals = source(t=t, z=z, z_dot=z_dot, y=y, y_dot=y_dot, zhat=zhat, zhat_dot=zhat_dot, ytilde=ytilde,
+                         param_rates=param_rates)
+        result = controller.step_signals(x, signals)
         u = result.u
         margin = estimation_margin(ytilde, gamma)  # (B, N)
         h_true = barrier_values(sim.safety_barrier, x, z, no_margin)
         if controller.barrier.produces_rows and result.h is not None:
             h_est = result.h
         else:
-            h_est = barrier_values(sim.safety_barrier, x, zhat, margin)
+            h_est = h_true
         distance = torch.linalg.vector_norm(x[:, None, pos_sel] - z[..., pos_sel], dim=-1)  # (B, N)
         status = result.status_code.to(x.device)
+        if result.nonfinite is not None:
+            per_scenario_nonfinite += result.nonfinite.cpu()
         metrics.update(z=z, zhat=zhat, margin=margin, h_true=h_true, h_est=h_est, distance=distance,
                        status=result.codes if result.codes is not None else status, pos=pos_sel,
-                       delta=result.delta, t=t)
+                       delta=result.delta, t=t, error_entries=error_entries,
+                       psi=controller.last_rows.psi if controller.last_rows is not None else None,
+                       own_barrier=controller.barrier.produces_rows)
         if k % cfg.record_every == 0 or k == steps:
             # every tensor here is fresh this step and never written to afterwards: no copies needed
             sample = dict(
@@ -443,7 +515,9 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
             agent_names=cfg.external.names or [f"UAV-{i + 1}" for i in range(cfg.n_agents)],
         ),
     )
-    summaries = metrics.summaries(cfg, record, wall_time_s=wall)
+    summaries = metrics.summaries(cfg, record, wall_time_s=wall, configs=sim.configs)
+    for summary, count in zip(summaries, per_scenario_nonfinite.tolist(), strict=True):
+        summary["nonfinite_rows_steps"] = int(count)
     return SimulationResult(cfg, record, summaries, bank, sim.law, wall)
 
 
@@ -473,10 +547,12 @@ def simulate(
     barrier: Barrier | Callable[..., torch.Tensor] | None = None,
     bank: ObserverBank | None = None,
     progress: bool = False,
+    scenarios: Sequence[ScenarioConfig] | None = None,
 ) -> SimulationResult:
     """Build and run ``config`` (see :func:`build_simulation` for the optional parts)."""
-    return build_simulation(config, network=network, barrier=barrier, bank=bank).run(progress=progress)
+    return build_simulation(config, network=network, barrier=barrier, bank=bank,
+                            scenarios=scenarios).run(progress=progress)
 
 
-__all__ = ["QPStatus", "Simulation", "SimulationResult", "barrier_values", "build_simulation", "run_simulation",
-           "simulate"]
+__all__ = ["QPStatus", "Simulation", "SimulationResult", "barrier_values", "batch_scenarios", "build_simulation",
+           "run_simulation", "simulate"]

@@ -9,6 +9,11 @@ import torch
 
 from ..control.qp import QPStatus
 
+OWN_BARRIER_TOL = 1e-3
+"""A step counts in ``own_barrier_negative_steps`` when the controller's own barrier is below ``-OWN_BARRIER_TOL``:
+the stated discretisation error of the sampled-data step (rows are exact at the sample instant, the input
+is held over ``dt = 0.01`` s)."""
+
 
 class RunningMetrics:
     """Running minima, counts and sums over all steps (independent of the record's decimation)."""
@@ -18,10 +23,12 @@ class RunningMetrics:
         self._minima = torch.full((3, batch, n_agents), math.inf, **opts)  # distance, h_true, h_est
         self.min_distance, self.min_h_true, self.min_h_est = self._minima.unbind(0)
         self.margin_valid = torch.zeros(batch, n_agents, **opts)
+        self.margin_valid_full = torch.zeros(batch, n_agents, **opts)
+        self.psi_negative = torch.zeros(batch, dtype=torch.long, device=like.device)
         self.safety_radius = float(safety_radius)
         self.first_collision = torch.full((batch, n_agents), math.inf, **opts)  # first time below the radius
         self.max_delta = torch.full((batch,), -math.inf, **opts)
-        self.est_barrier_negative = torch.zeros(batch, dtype=torch.long, device=like.device)
+        self.own_barrier_negative = torch.zeros(batch, dtype=torch.long, device=like.device)
         self.sq_error = torch.zeros(batch, n_agents, **opts)
         self.sq_error_pos = torch.zeros(batch, n_agents, **opts)
         self._counts = np.zeros((batch, len(QPStatus)), dtype=np.int64)
@@ -47,27 +54,41 @@ class RunningMetrics:
         pos: list[int] | slice,
         delta: torch.Tensor,
         t: float,
+        error_entries: list[int] | slice | None = None,
+        psi: torch.Tensor | None = None,
+        own_barrier: bool = True,
     ) -> None:
         """Fold one step in: ``z``, ``zhat (B, N, n)``; ``margin``, ``h_true``, ``h_est``, ``distance (B, N)``;
         ``status (B,)`` :class:`QPStatus` codes; ``pos`` the position entries of the state; ``delta (B,)``;
-        ``t`` the step's time."""
+        ``t`` the step's time; ``error_entries`` the state entries whose estimation error the barrier
+        reads (``None``: all); ``psi (B, N)`` the second-order barrier of a relative-degree-2 row;
+        ``own_barrier`` whether the controller has a barrier of its own (``h_est``) to count."""
         sq = (z - zhat).square()  # (B, N, n)
         sq_sum = sq.sum(-1)  # (B, N)
+        sq_pos = sq[..., pos].sum(-1)  # (B, N)
         torch.minimum(self._minima, torch.stack([distance, h_true, h_est]), out=self._minima)
-        self.margin_valid += margin >= sq_sum.sqrt()
+        needed = sq_sum if error_entries is None else sq[..., error_entries].sum(-1)
+        self.margin_valid += margin >= needed.sqrt()
+        self.margin_valid_full += margin >= sq_sum.sqrt()
         self.sq_error += sq_sum
-        self.sq_error_pos += sq[..., pos].sum(-1)
+        self.sq_error_pos += sq_pos
+        if psi is not None and psi.numel():
+            self.psi_negative += (psi < -OWN_BARRIER_TOL).any(-1)
         codes = status if isinstance(status, np.ndarray) else status.cpu().numpy()
         self._counts[self._rows, codes] += 1
         newly = (distance < self.safety_radius) & torch.isinf(self.first_collision)
         self.first_collision.masked_fill_(newly, t)
         torch.maximum(self.max_delta, delta.to(self.max_delta.dtype), out=self.max_delta)
-        self.est_barrier_negative += (h_est < -1e-6).any(-1)
+        if own_barrier and h_est.numel():
+            self.own_barrier_negative += (h_est < -OWN_BARRIER_TOL).any(-1)
         self.steps += 1
 
-    def summaries(self, cfg, record, wall_time_s: float) -> list[dict]:
-        """One JSON-able summary per scenario (see docs/reproduction.md for the keys)."""
+    def summaries(self, cfg, record, wall_time_s: float, configs: list | None = None,
+                  counters: dict | None = None) -> list[dict]:
+        """One JSON-able summary per scenario (see docs/reproduction.md for the keys); ``configs`` are
+        the batch's per-scenario configs (default ``cfg`` for every entry)."""
         pos = list(record.position_indices)
+        cfgs = configs or [cfg] * cfg.batch
         names = record.meta.get("agent_names") or [f"UAV-{i + 1}" for i in range(cfg.n_agents)]
         out = []
         for b in range(cfg.batch):
@@ -77,10 +98,10 @@ class RunningMetrics:
             counts = self.status_counts[b].tolist()
             out.append(
                 dict(
-                    scenario=cfg.name,
+                    scenario=cfgs[b].name,
                     mode=cfg.mode,
                     barrier=record.meta.get("barrier"),
-                    seed=cfg.seed,
+                    seed=cfgs[b].seed,
                     T=cfg.T,
                     dt=cfg.dt,
                     steps=cfg.steps,
@@ -98,13 +119,19 @@ class RunningMetrics:
                     min_est_h=float(self.min_h_est[b].min()),
                     min_true_h_per_agent=self.min_h_true[b].tolist(),
                     min_est_h_per_agent=self.min_h_est[b].tolist(),
-                    est_barrier_negative_steps=int(self.est_barrier_negative[b]),
+                    own_barrier_negative_steps=int(self.own_barrier_negative[b]),
+                    own_barrier_tol=OWN_BARRIER_TOL,
+                    psi_negative_steps=int(self.psi_negative[b]),
                     est_error_rms=dict(
                         full_state=(self.sq_error[b] / self.steps).sqrt().tolist(),
                         position=(self.sq_error_pos[b] / self.steps).sqrt().tolist(),
                     ),
                     final_est_error=(record.z[-1, b] - record.zhat[-1, b]).norm(dim=-1).tolist(),
                     margin_validity=float(self.margin_valid[b].mean() / self.steps),
+                    margin_validity_full_state=float(self.margin_valid_full[b].mean() / self.steps),
+                    goal_blocked_by=[names[i] for i in blocked_goals(cfgs[b], pos)],
+                    time_to_goal=time_to_goal(record, b, cfg.goal_tolerance),
+                    collision_causes=collision_causes(record, b, self.first_collision[b].tolist(), names),
                     qp_failures=counts[int(QPStatus.FAILED_FALLBACK)],
                     cbf_relaxed_steps=counts[int(QPStatus.CBF_RELAXED)],
                     max_delta=float(self.max_delta[b]),
@@ -113,3 +140,41 @@ class RunningMetrics:
                 )
             )
         return out
+
+
+def blocked_goals(cfg, pos: list[int]) -> list[int]:
+    """External agents whose goal lies within ``safety_radius + goal_tolerance`` of the local destination:
+    an agent parked there keeps the local one from arriving, whatever the controller."""
+    local_goal = np.asarray(cfg.x_goal, dtype=np.float64)[pos]
+    reach = cfg.safety_radius + cfg.goal_tolerance
+    return [i for i, g in enumerate(cfg.external.goals) if float(np.linalg.norm(np.asarray(g) - local_goal)) < reach]
+
+
+def time_to_goal(record, b: int, tolerance: float) -> float | None:
+    """The first recorded time from which scenario ``b``'s local agent stays within ``tolerance`` of its
+    destination until the end (``None`` if it is not there at the end)."""
+    pos = list(record.position_indices)
+    err = (record.x[:, b, pos] - record.x_goal[b, pos]).norm(dim=-1)  # (K,)
+    inside = (err <= tolerance).cpu().numpy()
+    if not inside[-1]:
+        return None
+    outside = np.flatnonzero(~inside)
+    k = 0 if outside.size == 0 else int(outside[-1]) + 1
+    return round(float(record.t[k]), 9)
+
+
+def collision_causes(record, b: int, first_collision: list[float], names: list[str]) -> list[dict]:
+    """For each agent scenario ``b`` collided with: the estimate errors at the recorded sample nearest the
+    first collision (position and velocity error of the estimate, the margin, the controller's barrier)."""
+    pos = list(record.position_indices)
+    vel = [i for i in range(record.z.shape[-1]) if i not in pos]
+    out = []
+    for i, t in enumerate(first_collision):
+        if not math.isfinite(t):
+            continue
+        k = int(torch.argmin((record.t - t).abs()))
+        err = record.z[k, b, i] - record.zhat[k, b, i]
+        out.append(dict(agent=names[i], index=i, t=float(t), position_error=float(err[pos].norm()),
+                        velocity_error=float(err[vel].norm()) if vel else 0.0,
+                        margin=float(record.margin[k, b, i]), own_barrier=float(record.h_est[k, b, i])))
+    return out

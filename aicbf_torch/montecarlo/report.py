@@ -1,0 +1,121 @@
+"""The Monte Carlo outputs: ``montecarlo.json``, ``montecarlo.md`` and ``montecarlo.png``."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+from ..jsonsafe import dumps
+from .stats import aggregate
+
+
+def summarise(rows: list[dict], modes: list[str]) -> dict:
+    """``{"modes": {MODE: aggregate}, "versus_oracle": {...}}`` of the rows (one per seed and mode)."""
+    by_mode: dict[str, list[dict]] = defaultdict(list)
+    for row in rows:
+        by_mode[row["mode"]].append(row)
+    doc: dict = {"modes": {m: aggregate(sorted(by_mode[m], key=lambda r: r["seed"])) for m in modes if by_mode[m]}}
+    if "oracle" in by_mode:
+        oracle_hits = {r["seed"] for r in by_mode["oracle"] if r["metrics"]["collisions"]}
+        doc["versus_oracle"] = {
+            m: _beyond_oracle(by_mode[m], oracle_hits) for m in modes if m != "oracle" and by_mode[m]
+        }
+    return doc
+
+
+def _beyond_oracle(rows: list[dict], oracle_hits: set[int]) -> dict:
+    """Collisions of a mode in scenarios the oracle passes safely, with the estimate errors at the collision."""
+    cases = []
+    for r in rows:
+        if r["metrics"]["collisions"] and r["seed"] not in oracle_hits:
+            for cause in r["metrics"]["collision_causes"]:
+                cases.append(dict(seed=r["seed"], **cause))
+    pos = sorted(c["position_error"] for c in cases)
+    vel = sorted(c["velocity_error"] for c in cases)
+    covered = sum(1 for c in cases if c["margin"] >= c["position_error"])
+    return {
+        "scenarios": len({c["seed"] for c in cases}),
+        "collisions": len(cases),
+        "median_position_error_at_collision": pos[len(pos) // 2] if pos else None,
+        "median_velocity_error_at_collision": vel[len(vel) // 2] if vel else None,
+        "margin_covered_position_error": covered,
+        "cases": cases,
+    }
+
+
+def _fmt(v: object, digits: int = 3) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}" if abs(v) < 1e4 else f"{v:.3e}"
+    return str(v)
+
+
+def markdown(doc: dict, title: str, command: str) -> str:
+    """The Monte Carlo table as markdown (one row per mode)."""
+    lines = [f"### {title}", "", f"`{command}`", "",
+             "| mode | scenarios | collision rate [95% CI] | goal rate | median time to goal [s] | "
+             "min distance q05 / median [m] | own barrier < -tol (scenarios) | QP failures | relaxed steps | "
+             "margin validity |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for mode, a in doc["modes"].items():
+        lo, hi = a["collision_ci95"]
+        q = a["min_distance_quantiles"] or {}
+        lines.append(
+            f"| {mode} | {a['scenarios']} | {100 * a['collision_rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] | "
+            f"{100 * a['goal_rate']:.1f} % | {_fmt(a['median_time_to_goal'])} | {_fmt(q.get('q05'))} / "
+            f"{_fmt(q.get('median'))} | {'-' if mode == 'none' else a['scenarios_with_own_barrier_negative']} | "
+            f"{a['qp_failures']} | "
+            f"{a['relaxed_steps']} | {_fmt(a['bound_validity'])} |")
+    vs = doc.get("versus_oracle")
+    if vs:
+        lines += ["", "Collisions where the oracle is collision-free, with the estimate errors at the first collision:",
+                  "", "| mode | scenarios | collisions | median position error [m] | median velocity error [m/s] | "
+                  "margin >= position error |", "|---|---|---|---|---|---|"]
+        for mode, v in vs.items():
+            lines.append(f"| {mode} | {v['scenarios']} | {v['collisions']} | "
+                         f"{_fmt(v['median_position_error_at_collision'])} | "
+                         f"{_fmt(v['median_velocity_error_at_collision'])} | {v['margin_covered_position_error']} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(doc: dict, path: Path, title: str) -> Path:
+    """Collision and goal rates per mode with their 95 % Wilson intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    modes = list(doc["modes"])
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    for ax, key, ci, label in ((axes[0], "collision_rate", "collision_ci95", "collision rate [%]"),
+                               (axes[1], "goal_rate", "goal_ci95", "goal rate [%]")):
+        vals = [100 * doc["modes"][m][key] for m in modes]
+        lo = [100 * doc["modes"][m][ci][0] for m in modes]
+        hi = [100 * doc["modes"][m][ci][1] for m in modes]
+        err = [[max(0.0, v - a) for v, a in zip(vals, lo, strict=True)],
+               [max(0.0, b - v) for v, b in zip(vals, hi, strict=True)]]
+        ax.bar(modes, vals, yerr=err, capsize=4, color="#4C72B0")
+        ax.set_ylabel(label)
+        ax.set_ylim(0, 100)
+        ax.grid(axis="y", alpha=0.3)
+    n = max(a["scenarios"] for a in doc["modes"].values())
+    fig.suptitle(f"{title} ({n} scenarios per mode, 95% Wilson intervals)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_reports(rows: list[dict], modes: list[str], out_dir: str | Path, title: str, command: str) -> dict:
+    """Write ``montecarlo.json``, ``montecarlo.md`` and ``montecarlo.png`` into ``out_dir``; return the JSON."""
+    from ..atomic import atomic_write_bytes
+
+    out = Path(out_dir)
+    doc = summarise(rows, modes)
+    doc["family"] = title
+    doc["command"] = command
+    atomic_write_bytes(out / "montecarlo.json", (dumps(doc, indent=2) + "\n").encode())
+    atomic_write_bytes(out / "montecarlo.md", markdown(doc, title, command).encode())
+    plot(doc, out / "montecarlo.png", title)
+    return doc

@@ -1,0 +1,213 @@
+"""Batched Monte Carlo: many seeded scenarios of a family, each mode as one batched computation.
+
+Every batch entry is its own scenario (its own starts, goals, swirl and maneuver, drawn from its
+seed), so ``B`` scenarios cost one vectorised run instead of ``B`` runs. Seeds are split into
+chunks; chunks run in this process, in spawned local processes (``workers > 1``) or as Ray tasks.
+Each finished (seed, mode) is one line of ``results.jsonl``; a rerun into the same folder skips
+the lines already there.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..exceptions import ConfigError
+from ..jsonsafe import dumps
+
+BACKENDS = ("local", "ray")
+ROW_KEYS = (
+    "scenario", "seed", "collisions", "collided_with", "first_collision_time", "collision_causes",
+    "min_true_distance", "min_true_distance_per_agent", "min_true_h", "min_est_h", "goal_error", "reached_goal",
+    "time_to_goal", "goal_blocked_by", "own_barrier_negative_steps", "psi_negative_steps", "margin_validity",
+    "margin_validity_full_state", "qp_failures", "cbf_relaxed_steps", "nonfinite_rows_steps", "max_delta",
+    "est_error_rms",
+)
+"""The summary keys kept per (seed, mode) in ``results.jsonl``."""
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """One batched run: ``family`` scenarios for ``seeds`` in ``mode`` with ``overrides`` and ``T``."""
+
+    family: str
+    seeds: tuple[int, ...]
+    mode: str
+    T: float
+    overrides: tuple[tuple[str, Any], ...]
+    record_every: int
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"A:B"`` (A to B-1), ``"A-B"`` (A to B inclusive) or ``"1,5,9"`` -> seeds."""
+    text = text.strip()
+    try:
+        if ":" in text:
+            a, b = (int(v) for v in text.split(":", 1))
+            seeds = list(range(a, b))
+        elif "-" in text and not text.startswith("-"):
+            a, b = (int(v) for v in text.split("-", 1))
+            seeds = list(range(a, b + 1))
+        else:
+            seeds = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ConfigError(f"--seeds takes A:B (A to B-1), A-B or a comma list of integers, got {text!r}") from None
+    if not seeds or any(s < 0 for s in seeds):
+        raise ConfigError(f"--seeds {text!r} gives no seeds or a negative one; e.g. --seeds 0:500")
+    return seeds
+
+
+def run_chunk(chunk: Chunk) -> list[dict]:
+    """Run one chunk (in any process) and return its result rows."""
+    import warnings
+
+    import torch
+
+    from ..scenarios import get_scenario
+    from ..sim.closed_loop import simulate
+
+    torch.set_num_threads(1)
+    overrides = dict(chunk.overrides)
+    configs = [get_scenario(chunk.family, seed=s, mode=chunk.mode, T=chunk.T, record_every=chunk.record_every,
+                            **overrides) for s in chunk.seeds]
+    started = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = simulate(configs[0], scenarios=configs)
+    wall = time.perf_counter() - started
+    notes = sorted({str(w.message).split(";")[0] for w in caught})
+    rows = []
+    for seed, summary in zip(chunk.seeds, result.summaries, strict=True):
+        rows.append(dict(family=chunk.family, seed=seed, mode=chunk.mode, T=chunk.T,
+                         metrics={k: summary[k] for k in ROW_KEYS},
+                         batch_wall_time_s=wall, batch_size=len(chunk.seeds), warnings=notes))
+    return rows
+
+
+def _chunks(family: str, seeds: Sequence[int], modes: Sequence[str], T: float, overrides: dict, chunk_size: int,
+            record_every: int) -> list[Chunk]:
+    frozen = tuple(sorted(overrides.items()))
+    out = []
+    for mode in modes:
+        for i in range(0, len(seeds), chunk_size):
+            out.append(Chunk(family, tuple(seeds[i : i + chunk_size]), mode, T, frozen, record_every))
+    return out
+
+
+def read_results(path: Path) -> list[dict]:
+    """The rows of ``results.jsonl`` (unreadable lines are skipped)."""
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and isinstance(row.get("metrics"), dict) and "seed" in row and "mode" in row:
+            rows.append(row)
+    return rows
+
+
+def run_montecarlo(
+    family: str,
+    seeds: Sequence[int],
+    modes: Sequence[str],
+    out_dir: str | Path,
+    *,
+    T: float = 15.0,
+    overrides: dict[str, Any] | None = None,
+    workers: int = 1,
+    backend: str = "local",
+    chunk_size: int | None = None,
+    record_every: int = 5,
+    on_chunk: Callable[[Chunk, list[dict]], None] | None = None,
+) -> list[dict]:
+    """Run ``family`` for every seed and mode; append rows to ``out_dir/results.jsonl``; return all rows.
+
+    Args:
+        family: a seeded family (``random``, ``random-N``, ``maneuver``, each also ``/full-output``).
+        seeds, modes: what to run (modes from :data:`aicbf_torch.scenarios.MODES`).
+        T: the duration of every run [s].
+        overrides: dotted settings applied to every scenario.
+        workers: processes (``local``) or concurrent tasks (``ray``).
+        chunk_size: scenarios per batched run (default: the seeds split evenly over the workers,
+            at most 250 per run).
+        record_every: record decimation of each run (metrics use every step).
+    """
+    from ..scenarios import MODES, family_of
+
+    if family_of(family) is None:
+        raise ConfigError(f"{family!r} is not a seeded family; use random, random-N, maneuver or maneuver-N "
+                          "(each also /full-output)")
+    unknown = [m for m in modes if m not in MODES]
+    if unknown or not modes:
+        raise ConfigError(f"unknown mode(s) {unknown}; valid modes: {', '.join(MODES)}")
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend {backend!r} is unknown; valid: {', '.join(BACKENDS)}")
+    if int(workers) != workers or workers < 1:
+        raise ConfigError(f"workers must be a positive integer, got {workers!r}")
+    if not (isinstance(T, (int, float)) and math.isfinite(T) and T > 0):
+        raise ConfigError(f"T must be a finite number > 0, got {T!r}")
+    overrides = dict(overrides or {})
+    from ..scenarios import get_scenario
+
+    get_scenario(family, seed=int(seeds[0]), mode=modes[0], T=T, **overrides)  # refuse bad settings up front
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "results.jsonl"
+    done = {(r["seed"], r["mode"]) for r in read_results(path) if r.get("family") == family and r.get("T") == T}
+    todo_modes = {m: [s for s in seeds if (s, m) not in done] for m in modes}
+    size = chunk_size or max(1, min(250, math.ceil(len(seeds) / workers)))
+    chunks = [c for m in modes for c in _chunks(family, todo_modes[m], [m], T, overrides, size, record_every)]
+
+    def record(chunk: Chunk, rows: list[dict]) -> None:
+        with path.open("a", encoding="utf-8") as fh:
+            for row in rows:
+                fh.write(dumps(row) + "\n")
+            fh.flush()
+        if on_chunk is not None:
+            on_chunk(chunk, rows)
+
+    if backend == "ray":
+        _run_ray(chunks, workers, record)
+    elif workers == 1 or len(chunks) <= 1:
+        for chunk in chunks:
+            record(chunk, run_chunk(chunk))
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futures = {pool.submit(run_chunk, c): c for c in chunks}
+            for fut in as_completed(futures):
+                record(futures[fut], fut.result())
+    wanted = set(seeds)
+    return [r for r in read_results(path) if r.get("family") == family and r.get("T") == T
+            and r["seed"] in wanted and r["mode"] in modes]
+
+
+def _run_ray(chunks: list[Chunk], workers: int, record: Callable[[Chunk, list[dict]], None]) -> None:
+    try:
+        import ray
+    except ImportError as exc:
+        raise ConfigError("backend 'ray' needs Ray: pip install 'aicbf-torch[ray]' (or use --backend local)") from exc
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0)(run_chunk)
+        refs = {remote.remote(c): c for c in chunks}
+        pending = list(refs)
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            for ref in ready:
+                record(refs[ref], ray.get(ref))
+    finally:
+        if started:
+            ray.shutdown()

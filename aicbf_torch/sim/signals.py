@@ -1,0 +1,189 @@
+"""What the barrier rows read each step, with the true time derivatives of every part.
+
+A barrier ``h(x, zhat, margin)`` of relative degree 2 is enforced through
+``psi = h' + alpha1(h)``, whose row needs ``zhat''`` and ``margin''`` as well as ``zhat'`` and
+``margin'`` (:func:`aicbf_torch.barriers.lie.barrier_rows`). :class:`SignalSource` supplies them:
+
+- **Estimates** (modes ``cbf`` and ``aicbf``): ``zhat'`` is the observer's own field at the weights
+  held over the coming step; ``zhat''`` is that field's derivative along itself,
+  ``zhat'' = (A_c + dN/dzhat) zhat' + H y' + dN/dtheta theta'``, a Jacobian-vector product through
+  any network (``torch.func.jvp``), with ``y'`` the law's output-derivative estimate and ``theta'``
+  the learning law's parameter rate (its update over the step divided by ``dt``). Without the last
+  term the rows would chase the acceleration the field has between two weight updates, which the
+  next update undoes (measured on ``paper/full-output``: ``|zhat''|`` about 25 m/s^2 against true
+  accelerations near 1). The margin
+  ``|ytilde| / sqrt(gamma)`` is a sampled signal: its rate and its second rate are the backward
+  first and second differences of its samples (zero until two, resp. three, samples exist). The
+  instantaneous rate ``ytilde . ytilde' / |ytilde|`` at the freshly updated field is not used:
+  the learned field is stiff against the control step, so that rate describes the first instant
+  of the step, not the step (measured: -0.23 against a real -0.011 per second on
+  ``paper-same-goal/full-output``).
+- **Oracle** (mode ``oracle``): the true external states ``z``, their true rates ``z' = F(z, t)``
+  and ``z'' = dF/dz z' + dF/dt`` (a JVP through the simulator's external dynamics), margin zero.
+  It is the upper bound of what any estimator allows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..barriers.margin import estimation_margin
+from ..observers.bank import ObserverBank
+
+
+@dataclass
+class BarrierSignals:
+    """One step's barrier inputs for B scenarios and N external agents.
+
+    Attributes:
+        zhat, zhat_dot: the external states the barrier reads and their rates ``(B, N, n)``.
+        zhat_ddot: their second derivatives ``(B, N, n)`` (``None`` when the barrier has relative degree 1).
+        margin: ``(B, N)`` the margin the barrier reads (zero in ``cbf`` and ``oracle`` modes).
+        margin_dot, margin_ddot: its first and second rates ``(B, N)`` (``None``: margin rate off).
+    """
+
+    zhat: torch.Tensor
+    zhat_dot: torch.Tensor
+    zhat_ddot: torch.Tensor | None
+    margin: torch.Tensor
+    margin_dot: torch.Tensor | None
+    margin_ddot: torch.Tensor | None
+
+
+class SampledRates:
+    """Backward first and second differences of a signal sampled every ``dt`` seconds.
+
+    ``update(s_k)`` returns ``((s_k - s_{k-1}) / dt, (s_k - 2 s_{k-1} + s_{k-2}) / dt^2)``, each zero
+    until enough samples exist.
+    """
+
+    def __init__(self, dt: float) -> None:
+        self.dt = float(dt)
+        self.reset()
+
+    def reset(self) -> None:
+        self._last: torch.Tensor | None = None
+        self._last_rate: torch.Tensor | None = None
+
+    def update(self, value: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._last is None:
+            rate = torch.zeros_like(value)
+            second = torch.zeros_like(value)
+        else:
+            rate = (value - self._last) / self.dt
+            second = torch.zeros_like(value) if self._last_rate is None else (rate - self._last_rate) / self.dt
+            self._last_rate = rate
+        self._last = value.clone()
+        return rate, second
+
+
+def observer_acceleration(
+    bank: ObserverBank,
+    zhat: torch.Tensor,
+    y: torch.Tensor,
+    zhat_dot: torch.Tensor,
+    y_dot: torch.Tensor,
+    param_rates: dict[str, torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """``zhat'' (B, N, n)``: the total derivative of the observer field ``zhat' = A_c zhat + N_theta(zhat)
+    + H y`` along ``(zhat', y', theta')``, i.e. ``(A_c + dN/dzhat) zhat' + H y' + dN/dtheta theta'``, by
+    one forward-mode JVP through the network.
+
+    ``param_rates`` maps the approximator's parameter names to their rates ``theta'`` (the learning
+    law's, ``-alpha dJ/dtheta``); without it the weights are taken as constant.
+    """
+    approx = bank.approximator
+    params = dict(approx.named_parameters())
+    rates = {name: (param_rates or {}).get(name, torch.zeros_like(p)) for name, p in params.items()}
+    primal = {name: p.detach() for name, p in params.items()}
+
+    def field(zh: torch.Tensor, yy: torch.Tensor, theta: dict[str, torch.Tensor]) -> torch.Tensor:
+        net = torch.func.functional_call(approx, theta, (zh,))
+        out = net + zh @ bank.A_c.T + yy @ bank.H.T
+        return out + bank.model_offset if bank.reference != "origin" else out
+
+    _, second = torch.func.jvp(field, (zhat, y, primal), (zhat_dot, y_dot, rates))
+    return second
+
+
+def true_acceleration(external: torch.nn.Module, z: torch.Tensor, z_dot: torch.Tensor, t: float) -> torch.Tensor:
+    """``z'' (B, N, n)`` of the true external dynamics ``F(z, t)``: ``dF/dz z' + dF/dt`` by one JVP."""
+    tt = torch.tensor(float(t), dtype=z.dtype, device=z.device)
+    _, second = torch.func.jvp(lambda zz, ts: external(zz, ts), (z, tt), (z_dot, torch.ones_like(tt)))
+    return second
+
+
+class SignalSource:
+    """Builds :class:`BarrierSignals` each step for one run (see the module docstring).
+
+    Args:
+        mode: ``oracle`` (true states and dynamics) or anything else (the observers' estimates).
+        bank: the observer bank.
+        external: the true external dynamics (read only in ``oracle`` mode).
+        relative_degree: the barrier's (``zhat''`` is computed only for 2).
+        gamma: the margin's constant.
+        dt: the control step.
+        use_margin: ``False`` gives a zero margin (``cbf`` mode, or a barrier without margin).
+        margin_rate: ``False`` drops the margin's rates (``ControllerConfig.margin_rate``).
+    """
+
+    def __init__(
+        self,
+        *,
+        mode: str,
+        bank: ObserverBank,
+        external: torch.nn.Module,
+        relative_degree: int,
+        gamma: float,
+        dt: float,
+        use_margin: bool,
+        margin_rate: bool,
+    ) -> None:
+        self.oracle = mode == "oracle"
+        self.bank, self.external = bank, external
+        self.second_order = relative_degree == 2
+        self.gamma = gamma
+        self.use_margin = use_margin and not self.oracle
+        self.margin_rate = margin_rate
+        self.rates = SampledRates(dt)
+
+    def reset(self) -> None:
+        self.rates.reset()
+
+    def __call__(
+        self,
+        *,
+        t: float,
+        z: torch.Tensor,
+        z_dot: torch.Tensor,
+        y: torch.Tensor,
+        y_dot: torch.Tensor | None,
+        zhat: torch.Tensor,
+        zhat_dot: torch.Tensor,
+        ytilde: torch.Tensor,
+        param_rates: dict[str, torch.Tensor] | None = None,
+    ) -> BarrierSignals:
+        """The signals at sample time ``t`` from the true ``z, z' (B, N, n)`` (oracle only), the outputs
+        ``y (B, N, p)`` with their estimated rate ``y'`` (``None`` before the second sample: then
+        ``y' = C zhat'``, no innovation rate), the estimates ``zhat, zhat'``, ``ytilde (B, N, p)`` and
+        the learning law's parameter rates (see :func:`observer_acceleration`)."""
+        zeros = ytilde.new_zeros(ytilde.shape[:-1])  # (B, N)
+        if self.oracle:
+            zdd = true_acceleration(self.external, z, z_dot, t) if self.second_order else None
+            rate = zeros if self.margin_rate else None
+            return BarrierSignals(z, z_dot, zdd, zeros, rate, rate)
+        zdd = None
+        if self.second_order:
+            if y_dot is None:
+                y_dot = zhat_dot @ self.bank.C.T
+            zdd = observer_acceleration(self.bank, zhat, y, zhat_dot, y_dot, param_rates)
+        if not self.use_margin:
+            rate = zeros if self.margin_rate else None
+            return BarrierSignals(zhat, zhat_dot, zdd, zeros, rate, rate)
+        margin = estimation_margin(ytilde, self.gamma)  # (B, N)
+        if not self.margin_rate:
+            return BarrierSignals(zhat, zhat_dot, zdd, margin, None, None)
+        margin_dot, margin_ddot = self.rates.update(margin)
+        return BarrierSignals(zhat, zhat_dot, zdd, margin, margin_dot, margin_ddot)
