@@ -39,14 +39,17 @@ RUNS: dict[str, tuple[str, dict]] = {
     "static_nominal": ("paper-static/full-output", {"mode": "none"}),
     "same_goal": ("paper-same-goal/full-output", {}),
     "same_goal_oracle": ("paper-same-goal/full-output", {"mode": "oracle"}),
+    "same_goal_raicbf": ("paper-same-goal/full-output", {"mode": "raicbf"}),
     "fig11_none": ("fig11/full-output", {"mode": "none"}),
     "fig11_cbf": ("fig11/full-output", {"mode": "cbf"}),
     "fig11_aicbf": ("fig11/full-output", {"mode": "aicbf"}),
     "fig11_oracle": ("fig11/full-output", {"mode": "oracle"}),
+    "fig11_raicbf": ("fig11/full-output", {"mode": "raicbf"}),
     "fig11_positions_none": ("fig11", {"mode": "none"}),
     "fig11_positions_cbf": ("fig11", {"mode": "cbf"}),
     "fig11_positions_aicbf": ("fig11", {"mode": "aicbf"}),
     "fig11_positions_oracle": ("fig11", {"mode": "oracle"}),
+    "fig11_positions_raicbf": ("fig11", {"mode": "raicbf"}),
 }
 
 
@@ -206,12 +209,16 @@ def fig10(r: dict[str, SimulationResult]) -> tuple[dict, bool, str]:
     return values, ok, reason
 
 
-def fig11_oracle(r: dict[str, SimulationResult], prefix: str = "fig11_") -> tuple[dict, bool, str]:
-    s = r[f"{prefix}oracle"].summary
-    values = dict(collisions_oracle=s["collisions"], min_distance_oracle=round(s["min_true_distance"], 3),
-                  goal_error=round(s["goal_error"], 3))
+def fig11_single(r: dict[str, SimulationResult], prefix: str = "fig11_",
+                 mode: str = "oracle") -> tuple[dict, bool, str]:
+    """One mode on Fig. 11's scenario: no collision and the goal reached."""
+    s = r[f"{prefix}{mode}"].summary
+    values = {f"collisions_{mode}": s["collisions"], f"min_distance_{mode}": round(s["min_true_distance"], 3),
+              "goal_error": round(s["goal_error"], 3)}
+    if "bound_validity_velocity" in s:
+        values["bound_validity"] = round(s["bound_validity"], 4)
     ok = not s["collisions"] and s["reached_goal"]
-    return values, ok, "" if ok else f"the oracle collides with {_collision_text(s)} or misses the goal"
+    return values, ok, "" if ok else f"{mode} collides with {_collision_text(s)} or misses the goal"
 
 
 def fig11(r: dict[str, SimulationResult], prefix: str = "fig11_") -> tuple[dict, bool, str]:
@@ -241,6 +248,8 @@ CLAIMS: list[Claim] = [
           ("same_goal",), fig6c),
     Claim("6c", "same, oracle (the barrier on the true external states): the bound of any estimator",
           ("same_goal_oracle",), lambda r: fig6c(r, key="same_goal_oracle")),
+    Claim("6c", "same, robust AI-CBF (measured positions, learned error bounds)",
+          ("same_goal_raicbf",), lambda r: fig6c(r, key="same_goal_raicbf")),
     Claim("7", "the NN weight norm converges", ("headline",), fig7),
     Claim("8", "tracking error in x and y goes to ~0", ("headline",), fig8),
     Claim("9", "every AI-CBF h_i stays >= 0, dipping near 0 when a UAV passes", ("headline",), fig9),
@@ -251,9 +260,13 @@ CLAIMS: list[Claim] = [
           ("fig11_positions_none", "fig11_positions_cbf", "fig11_positions_aicbf"),
           lambda r: fig11(r, prefix="fig11_positions_")),
     Claim("11", "oracle (true external states): avoids both UAVs and reaches the goal", ("fig11_oracle",),
-          fig11_oracle),
+          fig11_single),
     Claim("11", "same, positions measured only", ("fig11_positions_oracle",),
-          lambda r: fig11_oracle(r, prefix="fig11_positions_")),
+          lambda r: fig11_single(r, prefix="fig11_positions_")),
+    Claim("11", "robust AI-CBF: avoids both UAVs and reaches the goal", ("fig11_raicbf",),
+          lambda r: fig11_single(r, mode="raicbf")),
+    Claim("11", "same, positions measured only", ("fig11_positions_raicbf",),
+          lambda r: fig11_single(r, prefix="fig11_positions_", mode="raicbf")),
 ]
 
 
@@ -284,11 +297,11 @@ def markdown_table(rows: list[dict]) -> str:
 START, END = "<!-- claims:start -->", "<!-- claims:end -->"
 
 
-def update_document(path: str | Path, table: str) -> None:
-    """Replace the text between the claims markers of ``path`` by ``table``."""
+def update_document(path: str | Path, table: str, start: str = START, end: str = END) -> None:
+    """Replace the text between the markers ``start`` and ``end`` of ``path`` by ``table``."""
     path = Path(path)
     text = path.read_text()
-    pattern = re.compile(re.escape(START) + ".*?" + re.escape(END), re.S)
+    pattern = re.compile(re.escape(start) + ".*?" + re.escape(end), re.S)
     if not pattern.search(text):
-        raise ValueError(f"{path} has no {START} ... {END} markers")
-    path.write_text(pattern.sub(lambda _: f"{START}\n{table}{END}", text))
+        raise ValueError(f"{path} has no {start} ... {end} markers")
+    path.write_text(pattern.sub(lambda _: f"{start}\n{table}{end}", text))

@@ -144,9 +144,16 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
 
     rows = run_montecarlo(args.family, seeds, modes, out, T=args.T, overrides=overrides, workers=args.workers,
                           backend=args.backend, chunk_size=args.chunk, on_chunk=progress)
-    command = "aicbf " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("aicbf") else (
-        f"aicbf montecarlo {args.family} --seeds {args.seeds} --modes {args.modes} --T {args.T:g}")
+    command = (f"aicbf montecarlo {args.family} --seeds {args.seeds} --modes {args.modes} --T {args.T:g}"
+               + "".join(f" --set {item}" for item in args.set or []))
     doc = write_reports(rows, modes, out, args.family, command)
+    if args.update is not None:
+        from .claims import update_document
+        from .montecarlo import markdown
+
+        start, end = f"<!-- montecarlo:{args.family}:start -->", f"<!-- montecarlo:{args.family}:end -->"
+        update_document(args.update, markdown(doc, args.family, command), start=start, end=end)
+        print(f"updated the {args.family} table of {args.update}")
     for mode, a in doc["modes"].items():
         lo, hi = a["collision_ci95"]
         print(f"{mode:8s} scenarios={a['scenarios']} collision_rate={100 * a['collision_rate']:.1f}% "
@@ -163,12 +170,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="run a scenario: summary.json, figures, TensorBoard events")
     _add_common(run, "runs/<scenario>/<mode>")
-    run.add_argument("--mode", choices=MODES, help="barrier mode: none, cbf, aicbf (Fig. 11) or oracle")
+    run.add_argument("--mode", choices=MODES, help="barrier mode: none, cbf, aicbf (Fig. 11), oracle, raicbf, rcbf")
     run.add_argument("--batch", type=int, help="run B copies of the scenario in one batched computation")
     run.add_argument("--observer-checkpoint", type=Path, help="warm-start the observers from this checkpoint")
     run.set_defaults(func=cmd_run)
 
-    compare = sub.add_parser("compare", help="run the three modes and draw the Fig. 11 comparison")
+    compare = sub.add_parser("compare", help="run none, cbf, aicbf, raicbf and oracle; draw the Fig. 11 comparison")
     _add_common(compare, "runs/<scenario>/compare")
     compare.set_defaults(func=cmd_compare)
 
@@ -188,6 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--backend", choices=("local", "ray"), default="local")
     mc.add_argument("--chunk", type=int, help="scenarios per batched run (default: seeds / workers, at most 250)")
     mc.add_argument("--quiet", action="store_true", help="no progress lines")
+    mc.add_argument("--update", type=Path, help="rewrite this family's table between its markers in a markdown "
+                    "file (<!-- montecarlo:FAMILY:start --> ... end -->)")
     mc.set_defaults(func=cmd_montecarlo)
 
     from .bench import add_bench_command

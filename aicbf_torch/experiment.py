@@ -12,8 +12,11 @@ from .atomic import atomic_write_bytes
 from .barriers.base import Barrier
 from .jsonsafe import dumps
 from .observers.bank import ObserverBank
-from .scenarios.config import MODES, ScenarioConfig
+from .scenarios.config import ScenarioConfig
 from .sim.closed_loop import SimulationResult, simulate
+
+COMPARE_MODES = ("none", "cbf", "aicbf", "raicbf", "oracle")
+"""The modes :func:`compare_modes` runs by default: the paper's three of Fig. 11, the robust AI-CBF and the oracle."""
 
 
 def write_json(path: str | Path, data: object) -> Path:
@@ -91,12 +94,12 @@ def compare_modes(
     config: ScenarioConfig,
     out_dir: str | Path | None = None,
     *,
-    modes: tuple[str, ...] = MODES,
+    modes: tuple[str, ...] = COMPARE_MODES,
     figures: bool = True,
     tensorboard: bool = True,
     progress: bool = False,
 ) -> dict[str, SimulationResult]:
-    """Run ``config`` in each mode (the paper's Fig. 11) and draw the comparison."""
+    """Run ``config`` in each mode (the paper's Fig. 11, plus ``raicbf`` and the ``oracle``) and draw the comparison."""
     results = {}
     for mode in modes:
         sub = None if out_dir is None else Path(out_dir) / mode

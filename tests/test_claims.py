@@ -126,10 +126,18 @@ def test_fig11_modes_positions_only(runs):
     assert ok
 
 
+@pytest.mark.parametrize("mode", ["oracle", "raicbf"])
 @pytest.mark.parametrize("prefix", ["fig11_", "fig11_positions_"])
-def test_fig11_oracle_avoids_both(runs, prefix):
-    values, ok, _ = claims.fig11_oracle(runs, prefix=prefix)
-    assert values["collisions_oracle"] == [] and values["min_distance_oracle"] >= SAFETY_RADIUS
+def test_fig11_oracle_and_raicbf_avoid_both(runs, prefix, mode):
+    values, ok, _ = claims.fig11_single(runs, prefix=prefix, mode=mode)
+    assert values[f"collisions_{mode}"] == [] and values[f"min_distance_{mode}"] >= SAFETY_RADIUS
+    assert ok
+
+
+def test_fig6c_raicbf_keeps_uav2_away(runs):
+    values, ok, _ = claims.fig6c(runs, key="same_goal_raicbf")
+    assert values["collisions"] == [] and values["own_barrier_negative_steps"] == 0
+    assert values["min_true_distance_uav2"] >= SAFETY_RADIUS and values["goal_error"] > GOAL_TOLERANCE
     assert ok
 
 

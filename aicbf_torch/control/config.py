@@ -151,3 +151,35 @@ class ControllerConfig:
             setattr(self, name, idx)
         if not isinstance(self.solver_options, dict):
             raise ConfigError(f"ControllerConfig.solver_options must be a dict, got {self.solver_options!r}")
+
+
+@dataclass
+class RobustConfig:
+    """Bounds of the robust modes (``raicbf``, ``rcbf``; see :mod:`aicbf_torch.sim.robust`).
+
+    Attributes:
+        a_max: the largest external acceleration [m/s^2]: ``rcbf``'s fixed bound, ``raicbf``'s prior.
+        v0_max: the largest external speed [m/s] before a velocity estimate exists (first sample).
+        window: the learned envelope's memory [s] (``raicbf``).
+        gain: its factor on the largest recent residual (``raicbf``).
+        floor: its additive floor [m/s^2] (``raicbf``).
+        warmup: residuals needed before the learned bound is used (``raicbf``).
+    """
+
+    a_max: float = 6.0
+    v0_max: float = 3.0
+    window: float = 1.0
+    gain: float = 2.0
+    floor: float = 0.2
+    warmup: int = 10
+
+    def __post_init__(self) -> None:
+        for name in ("a_max", "v0_max", "window", "gain"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ConfigError(f"RobustConfig.{name} must be a finite number > 0, got {value!r}")
+        if isinstance(self.floor, bool) or not isinstance(self.floor, (int, float)) or not (
+                math.isfinite(self.floor) and self.floor >= 0):
+            raise ConfigError(f"RobustConfig.floor must be a finite number >= 0, got {self.floor!r}")
+        if isinstance(self.warmup, bool) or int(self.warmup) != self.warmup or self.warmup < 1:
+            raise ConfigError(f"RobustConfig.warmup must be a positive integer, got {self.warmup!r}")

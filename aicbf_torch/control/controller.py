@@ -18,10 +18,11 @@ from typing import TYPE_CHECKING
 import torch
 
 from ..barriers.base import Barrier, as_barrier
-from ..barriers.class_k import make_class_k
+from ..barriers.class_k import LinearClassK, make_class_k
 from ..barriers.library import make_barrier
 from ..barriers.lie import BarrierRows, barrier_rows
 from ..barriers.margin import estimation_margin, estimation_margin_rate
+from ..barriers.robust import robust_position_rows
 from ..barriers.validation import check_all_finite, check_finite, check_shape, check_tensor
 from ..dynamics.base import ControlAffine
 from ..exceptions import ConfigError, MeasurementError, ShapeError
@@ -32,6 +33,7 @@ from .nominal import NominalController
 from .qp import CbfClfQP, QPResult, QPStatus
 
 if TYPE_CHECKING:
+    from ..sim.robust import RobustSignals
     from ..sim.signals import BarrierSignals
 
 
@@ -89,6 +91,7 @@ class SafetyController:
         if getattr(nominal, "input_dim", m) != m:
             raise ConfigError(f"nominal controller has {nominal.input_dim} inputs, the dynamics {m}")
         alpha1 = make_class_k(cfg.hocbf_class_k, cfg.hocbf_gain)
+        self.alpha1 = alpha1
         if barrier is None:
             self.barrier = make_barrier(
                 cfg.barrier,
@@ -325,6 +328,29 @@ class SafetyController:
         x = x.detach()
         rows, clf_terms, _, _ = self._rows(x, s.zhat, s.zhat_dot, s.zhat_ddot, s.margin, s.margin_dot, s.margin_ddot)
         return self._solve(x, rows, clf_terms, u_nom)
+
+    def step_robust(self, x: torch.Tensor, signals: RobustSignals, *, u_nom: torch.Tensor | None = None) -> QPResult:
+        """Safe inputs from the robust rows (:func:`~aicbf_torch.barriers.robust.robust_position_rows`) on
+        measured positions and bounded velocity / acceleration estimates (modes ``raicbf``, ``rcbf``).
+
+        The position barrier's radius, inner gain and the outer class-K come from the config.
+        """
+        cfg = self.config
+        if type(self.alpha1) is not LinearClassK:
+            raise ConfigError("the robust rows need a linear hocbf_class_k; set controller.hocbf_class_k='linear'")
+        x = x.detach()
+        f, g = self.dynamics.f(x), self.dynamics.g(x)
+        jac_fn = getattr(self.dynamics, "f_jacobian", None)
+        jac = jac_fn(x) if jac_fn is not None else None
+        if jac is None:
+            with torch.enable_grad():
+                jac = torch.func.vmap(torch.func.jacrev(lambda xi: self.dynamics.f(xi.unsqueeze(0)).squeeze(0)))(x)
+        s = signals
+        rows = robust_position_rows(
+            x, f, g, jac, s.p, s.v_hat, s.a_hat, s.eps_v, s.eps_a,
+            position_indices=cfg.position_indices, r_min=cfg.r_min, alpha1=self.alpha1, class_k=self.class_k,
+        )
+        return self._solve(x, rows, self.clf(x, f, g), u_nom)
 
     def _solve(self, x: torch.Tensor, rows: BarrierRows, clf_terms: CLFTerms, u_nom: torch.Tensor | None) -> QPResult:
         if u_nom is None:

@@ -46,6 +46,12 @@ class ObserverLaw(torch.optim.Optimizer):
     than ``max_iters`` updates, ``theta_i <- theta_i - alpha dt dJ_i/dtheta_i``; agents below the
     threshold are left alone. ``step(closure)`` instead minimises a user objective
     ``closure() -> J (B, N)`` by autograd with the same masking.
+
+    Two robustness modifications of adaptive control, off by default and ablatable: ``sigma > 0``
+    adds the sigma-modification leak ``theta' = ... - sigma theta`` (Ioannou and Kokotovic), and
+    ``w_max`` projects each agent's parameters back onto the ball ``|theta_i| <= w_max`` after every
+    step (parameter projection), so the learned field, and the model-error envelope of the robust
+    modes, stay bounded.
     """
 
     needs_output_derivative = True
@@ -57,7 +63,13 @@ class ObserverLaw(torch.optim.Optimizer):
         dt: float,
         delta_th: float = 0.0,
         max_iters: int = 1,
+        sigma: float = 0.0,
+        w_max: float | None = None,
     ) -> None:
+        if not (isinstance(sigma, (int, float)) and sigma >= 0 and sigma < float("inf")):
+            raise ConfigError(f"sigma (sigma-modification leak) must be a finite number >= 0, got {sigma!r}")
+        if w_max is not None and not (isinstance(w_max, (int, float)) and 0 < w_max < float("inf")):
+            raise ConfigError(f"w_max (parameter projection radius) must be None or a finite number > 0, got {w_max!r}")
         if not alpha > 0:
             raise ConfigError(f"alpha (learning rate) must be > 0, got {alpha}")
         if not dt > 0:
@@ -78,6 +90,8 @@ class ObserverLaw(torch.optim.Optimizer):
         super().__init__(params, dict(alpha=float(alpha), dt=float(dt), delta_th=float(delta_th),
                                       max_iters=int(max_iters)))
         self.bank = bank
+        self.sigma = float(sigma)
+        self.w_max = None if w_max is None else float(w_max)
         self._rates: torch.Tensor | None = None
 
     # -- objective ---------------------------------------------------------------------------
@@ -133,7 +147,29 @@ class ObserverLaw(torch.optim.Optimizer):
             iterations += mask
             self._rates = None
             J, dJ_dN = self.evaluate(y, y_dot)
+        if self._modify(group):
+            self._rates = None
+            J, _ = self.evaluate(y, y_dot)
         return LawStepResult(J0, J, iterations, rates=self._rates)
+
+    def _modify(self, group: dict) -> bool:
+        """The sigma-modification leak and the parameter projection; whether any parameter changed."""
+        changed = False
+        params = group["params"]
+        if self.sigma > 0:
+            for p in params:
+                p.mul_(1.0 - group["dt"] * self.sigma)
+            changed = True
+        if self.w_max is not None:
+            B, N = self.bank.batch, self.bank.n_agents
+            sq = sum(p.detach().reshape(B, N, -1).square().sum(-1) for p in params)  # (B, N)
+            norm = sq.sqrt()
+            scale = torch.where(norm > self.w_max, self.w_max / norm.clamp_min(1e-300), torch.ones_like(norm))
+            if bool((scale < 1).any()):
+                for p in params:
+                    p.mul_(scale.reshape(B, N, *([1] * (p.ndim - 2))).to(p.dtype))
+                changed = True
+        return changed
 
     def checked_step(self, y: torch.Tensor, y_dot: torch.Tensor | None) -> LawStepResult:
         """``step(y=y, y_dot=y_dot)`` for a ``y`` the caller has already checked (the simulators' call).

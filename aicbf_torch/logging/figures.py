@@ -17,6 +17,7 @@ written by :func:`save_figures` as ``<name>.png``:
 ``fig9_barriers``      controller barrier ``h_est`` and true barrier ``h_true`` (Fig. 9)
 ``fig10_delta``        CLF relaxation ``delta`` (Fig. 10)
 ``fig_distances``      true distance per agent against the safety radius
+``fig_bounds``         robust modes only: the error bounds beside the true errors
 =====================  ==============================================================
 
 The three-mode comparison of Fig. 11 is :func:`fig11_comparison`, written by
@@ -82,7 +83,8 @@ AGENT_COLORS = (
     "tab:olive",
     "tab:cyan",
 )
-MODE_LABELS = {"none": "No CBF", "cbf": "CBF", "aicbf": "AI-CBF"}
+MODE_LABELS = {"none": "No CBF", "cbf": "CBF", "aicbf": "AI-CBF", "raicbf": "robust AI-CBF", "rcbf": "robust CBF",
+               "oracle": "oracle (true states)"}
 
 
 def _np(value: torch.Tensor) -> np.ndarray:
@@ -441,6 +443,36 @@ def fig_distances(record: SimulationRecord, scenario: int = 0, caption: str | No
                            "distance [m]", caption, extra)
 
 
+def has_bounds(record: SimulationRecord) -> bool:
+    """Whether the run recorded the robust modes' error bounds (``raicbf``, ``rcbf``)."""
+    return record.bound_v is not None and bool(torch.isfinite(record.bound_a).any())
+
+
+def fig_bounds(record: SimulationRecord, scenario: int = 0, caption: str | None = None) -> Figure:
+    """The robust modes' error bounds beside the true errors they bound, per agent: external velocity
+    (``|v - vhat|`` against ``eps_v``) and acceleration (``|a - ahat|`` against ``eps_a``)."""
+    _check_record(record, scenario)
+    if not has_bounds(record):
+        raise ValueError("this run recorded no error bounds (only modes raicbf and rcbf do)")
+    t = _np(record.t)
+    fig = _new_figure((8.0, 5.6))
+    axes = fig.subplots(2, 1, sharex=True)
+    for ax, bound, err, label in ((axes[0], record.bound_v, record.error_v, "velocity error [m/s]"),
+                                  (axes[1], record.bound_a, record.error_a, "acceleration error [m/s^2]")):
+        b, e = _np(bound[:, scenario]), _np(err[:, scenario])
+        for i, name in enumerate(agent_names(record)):
+            ax.plot(t, b[:, i], color=_agent_color(i), lw=1.4, label=f"{name} bound")
+            ax.plot(t, e[:, i], color=_agent_color(i), lw=0.9, ls=":", label=f"{name} true error")
+        held = float(np.mean(e <= b + 1e-9))
+        ax.set_ylabel(label)
+        ax.set_yscale("symlog", linthresh=1e-3)
+        ax.grid(alpha=0.3)
+        ax.set_title(f"bound holds in {100 * held:.2f}% of the recorded samples", fontsize=9)
+    axes[0].legend(fontsize=6, ncol=2, loc="upper right")
+    axes[1].set_xlabel("t [s]")
+    return _finish(fig, "Error bounds of the robust rows against the true errors", record, caption)
+
+
 FIGURES: dict[str, Callable[..., Figure]] = {
     "fig4_snapshots": fig4_snapshots,
     "fig5_trajectories": fig5_trajectories,
@@ -538,7 +570,7 @@ def save_figures(
     """
     _check_record(record, scenario)
     captions = dict(captions or {})
-    unknown = sorted(set(captions) - set(FIGURE_NAMES) - {COMPARISON_NAME})
+    unknown = sorted(set(captions) - set(FIGURE_NAMES) - {COMPARISON_NAME, "fig_bounds"})
     if unknown:
         warnings.warn(f"captions for unknown figures {unknown} are ignored; known: {list(FIGURE_NAMES)}",
                       stacklevel=2)
@@ -547,6 +579,9 @@ def save_figures(
     for name, build in FIGURES.items():
         fig = build(record, scenario, caption=captions.get(name))
         paths[name] = save_figure(fig, out_dir / f"{name}.png")
+    if has_bounds(record):
+        paths["fig_bounds"] = save_figure(fig_bounds(record, scenario, caption=captions.get("fig_bounds")),
+                                          out_dir / "fig_bounds.png")
     return paths
 
 

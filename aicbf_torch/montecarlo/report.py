@@ -56,7 +56,7 @@ def markdown(doc: dict, title: str, command: str) -> str:
     lines = [f"### {title}", "", f"`{command}`", "",
              "| mode | scenarios | collision rate [95% CI] | goal rate | median time to goal [s] | "
              "min distance q05 / median [m] | own barrier < -tol (scenarios) | QP failures | relaxed steps | "
-             "margin validity |",
+             "bound validity |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for mode, a in doc["modes"].items():
         lo, hi = a["collision_ci95"]

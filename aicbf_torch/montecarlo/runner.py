@@ -27,8 +27,8 @@ ROW_KEYS = (
     "scenario", "seed", "collisions", "collided_with", "first_collision_time", "collision_causes",
     "min_true_distance", "min_true_distance_per_agent", "min_true_h", "min_est_h", "goal_error", "reached_goal",
     "time_to_goal", "goal_blocked_by", "own_barrier_negative_steps", "psi_negative_steps", "margin_validity",
-    "margin_validity_full_state", "qp_failures", "cbf_relaxed_steps", "nonfinite_rows_steps", "max_delta",
-    "est_error_rms",
+    "margin_validity_full_state", "bound_validity", "qp_failures", "cbf_relaxed_steps", "nonfinite_rows_steps",
+    "max_delta", "est_error_rms", "observer_max_real_eig",
 )
 """The summary keys kept per (seed, mode) in ``results.jsonl``."""
 

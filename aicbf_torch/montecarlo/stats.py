@@ -36,7 +36,7 @@ def aggregate(rows: list[dict]) -> dict:
     collided = sum(1 for r in rows if r["metrics"]["collisions"])
     reached = sum(1 for r in rows if r["metrics"]["reached_goal"])
     times = [r["metrics"]["time_to_goal"] for r in rows if r["metrics"]["time_to_goal"] is not None]
-    validity = [r["metrics"]["margin_validity"] for r in rows]
+    validity = [r["metrics"]["bound_validity"] for r in rows]
     return {
         "scenarios": n,
         "collisions": collided,

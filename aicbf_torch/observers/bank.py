@@ -120,6 +120,20 @@ class ObserverBank(nn.Module):
         out = torch.addmm(out, y.reshape(-1, p), self.H.T)
         return out.reshape(zhat.shape)
 
+    def field_jacobian(self, zhat: torch.Tensor | None = None) -> torch.Tensor:
+        """``d zhat'/d zhat = A_c + dN/dzhat`` ``(B, N, n, n)`` at ``zhat`` (default the bank's estimates), by
+        ``n`` forward-mode JVPs through the network: the observer's local linearisation, whose largest
+        real eigenvalue shows whether the learned observer is locally stable."""
+        zhat = self.zhat if zhat is None else zhat
+        n = self.state_dim
+        cols = []
+        for j in range(n):
+            tangent = torch.zeros_like(zhat)
+            tangent[..., j] = 1.0
+            _, col = torch.func.jvp(lambda z: self.approximator(z), (zhat.detach(),), (tangent,))
+            cols.append(col)
+        return self.A_c + torch.stack(cols, dim=-1)  # (B, N, n, n)
+
     def output(self, zhat: torch.Tensor | None = None) -> torch.Tensor:
         """``yhat = C zhat`` ``(B, N, p)``."""
         return (self.zhat if zhat is None else zhat) @ self.C.T

@@ -11,14 +11,17 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..control.config import ControllerConfig
+from ..control.config import ControllerConfig, RobustConfig
 from ..exceptions import ConfigError
 from ..observers.bank import ObserverBank
 from ..observers.config import LawConfig, ObserverConfig
 
-MODES = ("none", "cbf", "aicbf", "oracle")
+MODES = ("none", "cbf", "aicbf", "oracle", "raicbf", "rcbf")
 """``none``: nominal control only; ``cbf``: the barrier on the estimates without margin; ``aicbf``: with the
-estimation margin; ``oracle``: the barrier on the true external states and dynamics (no estimation)."""
+estimation margin; ``oracle``: the barrier on the true external states and dynamics (no estimation);
+``raicbf``: robust rows on the measured positions with the learned model's acceleration and online error
+bounds; ``rcbf``: the same rows with fixed worst-case bounds and no learning."""
+ROBUST_MODES = ("raicbf", "rcbf")
 PAPER_MODES = ("none", "cbf", "aicbf")
 """The three modes of the paper's Fig. 11."""
 
@@ -87,6 +90,7 @@ class ScenarioConfig:
     law: LawConfig = field(default_factory=LawConfig)
     learning: bool = True
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    robust: RobustConfig = field(default_factory=RobustConfig)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -132,7 +136,9 @@ class ScenarioConfig:
     def controller_config(self) -> ControllerConfig:
         """The controller settings with the barrier the mode selects."""
         barrier = self.controller.barrier
-        if barrier in PAPER_MODES or self.mode == "none":
+        if self.mode in ROBUST_MODES:
+            barrier = "position_hocbf"
+        elif barrier in PAPER_MODES or self.mode == "none":
             barrier = "cbf" if self.mode == "oracle" else self.mode
         return dataclasses.replace(self.controller, barrier=barrier)
 
@@ -200,7 +206,8 @@ def _where(obj: Any) -> str:
 def _revalidate(cfg: ScenarioConfig) -> ScenarioConfig:
     """Re-run the dataclasses' validation after in-place edits."""
     controller = ControllerConfig(**dataclasses.asdict(cfg.controller))
-    return dataclasses.replace(cfg, controller=controller)
+    robust = RobustConfig(**dataclasses.asdict(cfg.robust))
+    return dataclasses.replace(cfg, controller=controller, robust=robust)
 
 
 def _json_default(value: Any) -> Any:

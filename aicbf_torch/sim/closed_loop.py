@@ -16,6 +16,7 @@ barrier evaluated on the true states with no margin (``h_true``).
 from __future__ import annotations
 
 import inspect
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -37,11 +38,12 @@ from ..laws.base import ObserverLaw
 from ..laws.derivatives import OutputDerivative
 from ..observers.approximators import LinearInW
 from ..observers.bank import ObserverBank
-from ..scenarios.config import ScenarioConfig
+from ..scenarios.config import ROBUST_MODES, ScenarioConfig
 from .integrators import INTEGRATORS
 from .metrics import RunningMetrics
 from .observer_run import observer_step
 from .record import SimulationRecord
+from .robust import RobustSource
 from .signals import SignalSource
 
 
@@ -412,6 +414,14 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
         from tqdm.auto import tqdm
 
         iterator = tqdm(iterator, desc=cfg.name, unit="step", leave=False)
+    robust = None
+    vel_sel = list(controller.config.velocity_indices)
+    unbounded = x.new_full((cfg.batch, cfg.n_agents), math.nan)  # (B, N): no robust bound in this mode
+    bounds = (unbounded,) * 4
+    if cfg.mode in ROBUST_MODES:
+        robust = RobustSource(mode=cfg.mode, bank=bank, settings=cfg.robust,
+                              position_indices=controller.config.position_indices,
+                              velocity_indices=controller.config.velocity_indices, dt=cfg.dt)
     error_entries = getattr(controller.barrier, "error_indices", None)
     if error_entries is not None:
         error_entries = list(error_entries)
@@ -430,9 +440,17 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
             zhat_dot = bank.rates(bank.zhat, y)  # (B, N, n)
         zhat = bank.zhat.clone()
         ytilde = y - zhat @ CT  # (B, N, p)
-        signals = source(t=t, z=z, z_dot=z_dot, y=y, y_dot=y_dot, zhat=zhat, zhat_dot=zhat_dot, ytilde=ytilde,
-                         param_rates=param_rates)
-        result = controller.step_signals(x, signals)
+        if robust is not None:
+            rsig = robust(y)
+            result = controller.step_robust(x, rsig)
+            err_v = torch.linalg.vector_norm(z[..., vel_sel] - rsig.v_hat, dim=-1)  # (B, N)
+            err_a = torch.linalg.vector_norm(z_dot[..., vel_sel] - rsig.a_hat, dim=-1)  # (B, N)
+            metrics.update_bounds(err_v <= rsig.eps_v + 1e-9, err_a <= rsig.eps_a + 1e-9, rsig.learned)
+            bounds = (rsig.eps_v, rsig.eps_a, err_v, err_a)
+        else:
+            signals = source(t=t, z=z, z_dot=z_dot, y=y, y_dot=y_dot, zhat=zhat, zhat_dot=zhat_dot, ytilde=ytilde,
+                             param_rates=param_rates)
+            result = controller.step_signals(x, signals)
         u = result.u
         margin = estimation_margin(ytilde, gamma)  # (B, N)
         h_true = barrier_values(sim.safety_barrier, x, z, no_margin)
@@ -465,12 +483,17 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
                 u_nom=result.u_nom,
                 qp_status=status,
                 objective=law_result.objective_before if law_result is not None else torch.zeros_like(margin),
+                bound_v=bounds[0],
+                bound_a=bounds[1],
+                error_v=bounds[2],
+                error_a=bounds[3],
             )
             for name in RECORDED_TENSORS:
                 value = sample[name]
                 rec[name].append(value.detach() if value.requires_grad else value)
             rec_t.append(t)
         if k % cfg.weight_snapshot_every == 0 or k == steps:
+            metrics.update_stability(bank.field_jacobian(zhat))
             weight_t.append(t)
             flat_w = [p.detach().reshape(cfg.batch, cfg.n_agents, -1) for p in bank.approximator.parameters()]
             weights.append(torch.cat(flat_w, dim=-1).clone())
@@ -536,6 +559,10 @@ RECORDED = (
     "u_nom",
     "qp_status",
     "objective",
+    "bound_v",
+    "bound_a",
+    "error_v",
+    "error_a",
 )
 RECORDED_TENSORS = RECORDED[1:]
 

@@ -25,6 +25,11 @@ class RunningMetrics:
         self.margin_valid = torch.zeros(batch, n_agents, **opts)
         self.margin_valid_full = torch.zeros(batch, n_agents, **opts)
         self.psi_negative = torch.zeros(batch, dtype=torch.long, device=like.device)
+        self.bound_steps = 0
+        self.max_real_eig = torch.full((batch, n_agents), -math.inf, **opts)
+        self.valid_v = torch.zeros(batch, n_agents, **opts)
+        self.valid_a = torch.zeros(batch, n_agents, **opts)
+        self.learned_a = torch.zeros(batch, n_agents, **opts)
         self.safety_radius = float(safety_radius)
         self.first_collision = torch.full((batch, n_agents), math.inf, **opts)  # first time below the radius
         self.max_delta = torch.full((batch,), -math.inf, **opts)
@@ -83,6 +88,33 @@ class RunningMetrics:
             self.own_barrier_negative += (h_est < -OWN_BARRIER_TOL).any(-1)
         self.steps += 1
 
+    def _bound_summary(self, b: int) -> dict:
+        """``bound_validity`` (the fraction of steps where the barrier's error bound held on the true states:
+        the robust modes' velocity and acceleration bounds, else the margin) and the per-bound details."""
+        if not self.bound_steps:
+            return dict(bound_validity=float(self.margin_valid[b].mean() / self.steps))
+        v = _bound_fraction(self.valid_v[b], self.bound_steps)
+        a = _bound_fraction(self.valid_a[b], self.bound_steps)
+        return dict(
+            bound_validity=float(min(min(v), min(a))),
+            bound_validity_velocity=v,
+            bound_validity_acceleration=a,
+            learned_bound_fraction=_bound_fraction(self.learned_a[b], self.bound_steps),
+        )
+
+    def update_stability(self, jacobian: torch.Tensor) -> None:
+        """Fold in the observers' linearisation ``A_c + dN/dzhat`` ``(B, N, n, n)``: its largest real eigenvalue."""
+        eig = torch.linalg.eigvals(jacobian.detach()).real.amax(-1).to(self.max_real_eig.dtype)  # (B, N)
+        torch.maximum(self.max_real_eig, eig, out=self.max_real_eig)
+
+    def update_bounds(self, valid_v: torch.Tensor, valid_a: torch.Tensor, learned: torch.Tensor) -> None:
+        """Fold one step of the robust modes' bounds in: whether each held on the true states ``(B, N)``
+        and whether the learned acceleration bound was used."""
+        self.valid_v += valid_v
+        self.valid_a += valid_a
+        self.learned_a += learned
+        self.bound_steps += 1
+
     def summaries(self, cfg, record, wall_time_s: float, configs: list | None = None,
                   counters: dict | None = None) -> list[dict]:
         """One JSON-able summary per scenario (see docs/reproduction.md for the keys); ``configs`` are
@@ -129,6 +161,8 @@ class RunningMetrics:
                     final_est_error=(record.z[-1, b] - record.zhat[-1, b]).norm(dim=-1).tolist(),
                     margin_validity=float(self.margin_valid[b].mean() / self.steps),
                     margin_validity_full_state=float(self.margin_valid_full[b].mean() / self.steps),
+                    **self._bound_summary(b),
+                    observer_max_real_eig=self.max_real_eig[b].tolist(),
                     goal_blocked_by=[names[i] for i in blocked_goals(cfgs[b], pos)],
                     time_to_goal=time_to_goal(record, b, cfg.goal_tolerance),
                     collision_causes=collision_causes(record, b, self.first_collision[b].tolist(), names),
@@ -140,6 +174,10 @@ class RunningMetrics:
                 )
             )
         return out
+
+
+def _bound_fraction(count: torch.Tensor, steps: int) -> list[float]:
+    return (count / max(steps, 1)).tolist()
 
 
 def blocked_goals(cfg, pos: list[int]) -> list[int]:

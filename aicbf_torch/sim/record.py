@@ -31,6 +31,8 @@ class SimulationRecord:
         weights: ``(S, B, N, P)`` each observer's adaptive parameters, flattened.
         x_goal: ``(B, n)`` destination; ``position_indices``: position entries of the state.
         meta: JSON-able facts of the run (scenario, mode, safety_radius, dt, ...).
+        bound_v, bound_a: ``(K, B, N)`` the robust modes' bounds on the external velocity and
+            acceleration errors (NaN in the other modes); error_v, error_a: the true errors they bound.
     """
 
     t: torch.Tensor
@@ -52,6 +54,10 @@ class SimulationRecord:
     x_goal: torch.Tensor
     position_indices: tuple[int, ...] = (0, 1)
     meta: dict = field(default_factory=dict)
+    bound_v: torch.Tensor | None = None
+    bound_a: torch.Tensor | None = None
+    error_v: torch.Tensor | None = None
+    error_a: torch.Tensor | None = None
 
     @property
     def batch(self) -> int:

@@ -1,0 +1,110 @@
+"""The robust modes: rows that lower-bound the true psi', bounds valid on the true states, a covered
+estimate error that does not break safety, observer stability and the laws' modifications."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+
+from aicbf_torch import get_scenario, simulate
+from aicbf_torch.barriers.class_k import LinearClassK
+from aicbf_torch.barriers.robust import robust_position_rows
+from aicbf_torch.dynamics.local import PlanarUAV
+from aicbf_torch.exceptions import ConfigError
+from aicbf_torch.sim import robust as robust_module
+
+F64 = torch.float64
+
+
+def test_robust_row_lower_bounds_the_true_derivative_of_psi():
+    """For any true (v, a) within the bounds, the robust row's value is <= the true psi' + a(psi)."""
+    gen = torch.Generator().manual_seed(0)
+    local = PlanarUAV().double()
+    B, N = 64, 3
+    x = torch.randn(B, 4, generator=gen, dtype=F64) * 2
+    p = torch.randn(B, N, 2, generator=gen, dtype=F64) * 2
+    v_hat = torch.randn(B, N, 2, generator=gen, dtype=F64)
+    a_hat = torch.randn(B, N, 2, generator=gen, dtype=F64)
+    eps_v = torch.rand(B, N, generator=gen, dtype=F64) * 0.5
+    eps_a = torch.rand(B, N, generator=gen, dtype=F64)
+    u = torch.randn(B, 2, generator=gen, dtype=F64) * 3
+    k1, k = 1.7, 1.3
+    f, g = local.f(x), local.g(x)
+    rows = robust_position_rows(x, f, g, local.f_jacobian(x), p, v_hat, a_hat, eps_v, eps_a, position_indices=(0, 1),
+                                r_min=0.5, alpha1=LinearClassK(k1), class_k=LinearClassK(k))
+    for _ in range(20):  # true velocities and accelerations anywhere inside the bounds
+        dv = torch.randn(B, N, 2, generator=gen, dtype=F64)
+        dv = dv / dv.norm(dim=-1, keepdim=True) * eps_v.unsqueeze(-1) * torch.rand(B, N, 1, generator=gen, dtype=F64)
+        da = torch.randn(B, N, 2, generator=gen, dtype=F64)
+        da = da / da.norm(dim=-1, keepdim=True) * eps_a.unsqueeze(-1) * torch.rand(B, N, 1, generator=gen, dtype=F64)
+        v, a = v_hat + dv, a_hat + da
+        d = x[:, None, :2] - p
+        dist = d.norm(dim=-1)
+        nu = d / dist.unsqueeze(-1)
+        r = x[:, None, 2:] - v
+        acc = (f + torch.einsum("bnm,bm->bn", g, u))[:, None, 2:]
+        tangential = r - nu * (nu * r).sum(-1, keepdim=True)
+        psi = (nu * r).sum(-1) + k1 * (dist - 0.5)
+        psi_dot = tangential.square().sum(-1) / dist + (nu * (acc - a)).sum(-1) + k1 * (nu * r).sum(-1)
+        assert bool((rows.psi <= psi + 1e-12).all())
+        assert bool((rows.residual(u) <= psi_dot + k * psi + 1e-9).all())
+
+
+def test_robust_modes_need_measured_positions():
+    cfg = get_scenario("paper", mode="raicbf", T=0.05, **{"observer.C": [[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0],
+                                                                        [1.0, 1.0, 0.0, 0.0]]})
+    with pytest.raises(ConfigError, match="does not measure them"), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        simulate(cfg)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["paper", "paper/full-output", "fig11", "fig11/full-output", "paper-same-goal",
+                                  "paper-same-goal/full-output"])
+def test_raicbf_is_safe_on_the_shipped_scenarios_with_valid_bounds(name):
+    s = simulate(get_scenario(name, mode="raicbf")).summary
+    assert s["collisions"] == [] and s["own_barrier_negative_steps"] == 0
+    assert s["cbf_relaxed_steps"] == 0 and s["qp_failures"] == 0
+    assert s["bound_validity"] >= 0.99
+    if name.startswith("paper/"):
+        assert s["reached_goal"]
+
+
+def test_an_estimate_error_the_bound_covers_does_not_make_raicbf_collide(monkeypatch):
+    """fig11: plain CBF on the (1.3 m off) estimates collides with UAV-1; raicbf, with a deliberately wrong
+    velocity estimate (0.4 m/s off) whose bound is widened to cover it, does not."""
+    cbf = simulate(get_scenario("fig11", mode="cbf", T=4.0)).summary
+    assert 0 in cbf["collisions"]
+    original = robust_module.RobustSource.__call__
+
+    def wrong(self, y):
+        out = original(self, y)
+        offset = torch.zeros_like(out.v_hat)
+        offset[..., 0] = 0.4
+        return robust_module.RobustSignals(out.p, out.v_hat + offset, out.a_hat, out.eps_v + 0.4, out.eps_a,
+                                           out.learned)
+
+    monkeypatch.setattr(robust_module.RobustSource, "__call__", wrong)
+    s = simulate(get_scenario("fig11", mode="raicbf", T=4.0)).summary
+    assert s["collisions"] == [] and s["min_true_distance"] > 0.5
+    assert s["bound_validity"] == 1.0
+
+
+def test_rcbf_uses_the_fixed_bound_and_no_learning():
+    s = simulate(get_scenario("fig11/full-output", mode="rcbf", T=0.5, **{"robust.a_max": 2.0})).summary
+    assert s["learned_bound_fraction"] == [0.0, 0.0]
+    with pytest.raises(ConfigError, match="a_max"):
+        get_scenario("paper", **{"robust.a_max": -1.0})
+
+
+def test_observer_stability_is_reported_and_the_laws_can_bound_the_weights():
+    base = simulate(get_scenario("paper-same-goal/full-output", T=2.0)).summary
+    assert len(base["observer_max_real_eig"]) == 2 and all(v < 0 for v in base["observer_max_real_eig"])
+    projected = simulate(get_scenario("paper-same-goal/full-output", T=2.0, **{"law.w_max": 5.0})).summary
+    assert max(projected["final_weight_norm"]) <= 5.0 + 1e-9 < max(base["final_weight_norm"])
+    leaky = simulate(get_scenario("paper-same-goal/full-output", T=2.0, **{"law.sigma": 2.0})).summary
+    assert max(leaky["final_weight_norm"]) < max(base["final_weight_norm"])
+    with pytest.raises(ConfigError, match="sigma"):
+        simulate(get_scenario("paper", T=0.05, **{"law.sigma": -1.0}))
