@@ -246,7 +246,7 @@ CLAIMS: list[Claim] = [
     Claim("6b", "with static external UAVs the path barely deviates", ("static", "static_nominal"), fig6b),
     Claim("6c", "with UAV-2's destination at the local one, safety wins over reaching the goal",
           ("same_goal",), fig6c),
-    Claim("6c", "same, oracle (the barrier on the true external states): the bound of any estimator",
+    Claim("6c", "same, oracle (the same rows on the true external states)",
           ("same_goal_oracle",), lambda r: fig6c(r, key="same_goal_oracle")),
     Claim("6c", "same, robust AI-CBF (measured positions, learned error bounds)",
           ("same_goal_raicbf",), lambda r: fig6c(r, key="same_goal_raicbf")),

@@ -57,7 +57,8 @@ def _add_common(p: argparse.ArgumentParser, default_out: str) -> None:
 def cmd_list(args: argparse.Namespace) -> int:
     for name in SCENARIOS.names():
         print(f"{name:28s} {SCENARIOS.get(name)().description}")
-    print(f"{'random-N[/full-output]':28s} N external UAVs with seeded random starts and goals")
+    print(f"{'random-N[/full-output]':28s} N external UAVs with seeded random starts and goals (--seed S)")
+    print(f"{'maneuver-N[/full-output]':28s} the same with seeded time-varying maneuvers (--seed S)")
     return 0
 
 

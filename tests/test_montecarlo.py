@@ -61,3 +61,18 @@ def test_montecarlo_local_workers_match_inline(tmp_path):
     pooled = run_montecarlo("random-2", [5, 6], ["oracle"], tmp_path / "b", T=0.5, workers=2, chunk_size=1)
     key = sorted((r["seed"], r["metrics"]["min_true_distance"]) for r in inline)
     assert key == sorted((r["seed"], r["metrics"]["min_true_distance"]) for r in pooled)
+
+
+def test_montecarlo_refuses_reserved_settings_and_bad_chunks(tmp_path):
+    with pytest.raises(ConfigError, match="set by the Monte Carlo itself"):
+        run_montecarlo("random", [0], ["none"], tmp_path, overrides={"seed": 3})
+    with pytest.raises(ConfigError, match="chunk_size"):
+        run_montecarlo("random", [0], ["none"], tmp_path, chunk_size=-1)
+    assert main(["montecarlo", "random", "--seeds", "0:1", "--set", "T=3", "--out", str(tmp_path)]) == 2
+
+
+def test_montecarlo_resumes_only_rows_of_the_same_settings(tmp_path):
+    first = run_montecarlo("random-2", [1], ["oracle"], tmp_path, T=0.3)
+    other = run_montecarlo("random-2", [1], ["oracle"], tmp_path, T=0.3, overrides={"controller.r_min": 0.6})
+    assert len(first) == len(other) == 1 and first[0]["settings"] != other[0]["settings"]
+    assert len(read_results(tmp_path / "results.jsonl")) == 2

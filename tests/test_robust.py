@@ -84,7 +84,7 @@ def test_an_estimate_error_the_bound_covers_does_not_make_raicbf_collide(monkeyp
         offset = torch.zeros_like(out.v_hat)
         offset[..., 0] = 0.4
         return robust_module.RobustSignals(out.p, out.v_hat + offset, out.a_hat, out.eps_v + 0.4, out.eps_a,
-                                           out.learned)
+                                           out.model_predictor)
 
     monkeypatch.setattr(robust_module.RobustSource, "__call__", wrong)
     s = simulate(get_scenario("fig11", mode="raicbf", T=4.0)).summary
@@ -94,7 +94,7 @@ def test_an_estimate_error_the_bound_covers_does_not_make_raicbf_collide(monkeyp
 
 def test_rcbf_uses_the_fixed_bound_and_no_learning():
     s = simulate(get_scenario("fig11/full-output", mode="rcbf", T=0.5, **{"robust.a_max": 2.0})).summary
-    assert s["learned_bound_fraction"] == [0.0, 0.0]
+    assert s["model_predictor_fraction"] == [0.0, 0.0]
     with pytest.raises(ConfigError, match="a_max"):
         get_scenario("paper", **{"robust.a_max": -1.0})
 
@@ -108,3 +108,16 @@ def test_observer_stability_is_reported_and_the_laws_can_bound_the_weights():
     assert max(leaky["final_weight_norm"]) < max(base["final_weight_norm"])
     with pytest.raises(ConfigError, match="sigma"):
         simulate(get_scenario("paper", T=0.05, **{"law.sigma": -1.0}))
+
+
+def test_robust_settings_that_cannot_work_are_refused():
+    from aicbf_torch import FunctionBarrier
+
+    with pytest.raises(ConfigError, match="warmup"), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        simulate(get_scenario("paper", mode="raicbf", T=0.05, **{"robust.window": 0.05}))
+    with pytest.raises(ConfigError, match="sigma \\* dt"):
+        simulate(get_scenario("paper", T=0.05, **{"law.sigma": 200.0}))
+    with pytest.raises(ConfigError, match="takes no user barrier"):
+        simulate(get_scenario("paper", mode="rcbf", T=0.05),
+                 barrier=FunctionBarrier(lambda x, z, m: (x[:2] - z[:2]).norm() - 0.5, relative_degree=2))

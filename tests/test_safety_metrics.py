@@ -113,3 +113,9 @@ def test_batch_refuses_scenarios_that_differ_in_settings():
         batch_scenarios([a, b])
     with pytest.raises(ConfigError, match="same number"):
         batch_scenarios([a, get_scenario("random-3", seed=2)])
+
+
+def test_batch_must_agree_with_the_given_config():
+    configs = [get_scenario("random", seed=s, T=0.05) for s in (1, 2)]
+    with pytest.raises(ConfigError, match="differs"):
+        simulate(get_scenario("random", seed=1, T=0.05, **{"law.alpha": 1.0}), scenarios=configs)

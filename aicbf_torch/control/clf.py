@@ -6,7 +6,7 @@ Two are registered (``CLFS``), each built by ``factory(dynamics, nominal, Q=None
 - ``lyapunov``: ``V = e^T P e`` with ``A_cl^T P + P A_cl = -Q`` (``Q = I`` by default), ``A_cl`` the
   Jacobian (by autograd) of the closed loop ``x -> f(x) + g(x) u_nom(x)`` at the destination.
   ``u_nom`` then meets the CLF row near the destination, so ``delta > 0`` flags that the barrier
-  rows pushed ``u`` away from ``u_nom`` (method.md §4 [choice]).
+  rows pushed ``u`` away from ``u_nom`` ([choice], docs/paper-mapping.md).
 
 User CLFs subclass :class:`CLF` and write :meth:`CLF.value` for one state; the Lie derivatives
 then come from autograd.

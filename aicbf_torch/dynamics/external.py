@@ -16,7 +16,7 @@ class ExternalUAVs(AutonomousDynamics):
     with ``J`` the 90° rotation (a swirl about the goal, autonomous) and an optional time-varying
     maneuver ``a(t) = amp [sin(freq t + phase), cos(freq t + phase)]`` (a harder case: no
     ``phi(z)`` can represent it). This is the project's [choice] for the paper's unspecified
-    external dynamics (method.md §5).
+    external dynamics (docs/paper-mapping.md).
 
     Args:
         goals: ``(N, 2)`` or ``(B, N, 2)`` goal positions.

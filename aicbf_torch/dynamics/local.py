@@ -15,7 +15,7 @@ LOCAL_MODELS: Registry[type[ControlAffine]] = Registry("local model")
 class PlanarUAV(ControlAffine):
     """Planar UAV ``p' = v``, ``v' = -drag v + u``; state ``[px, py, vx, vy]``, ``u in R^2``.
 
-    This is the project's reading of the paper's local UAV (method.md §5, [choice]).
+    This is the project's reading of the paper's local UAV ([choice], docs/paper-mapping.md).
     """
 
     state_dim = 4
@@ -66,7 +66,7 @@ class DoubleIntegrator(PlanarUAV):
 
 @LOCAL_MODELS.register("paper_printed")
 class PaperPrinted(ControlAffine):
-    """The local model as printed in the paper's Sect. 5 (OCR reading of method.md §5).
+    """The local model as printed in the paper's Sect. 5 (an OCR reading; docs/paper-mapping.md).
 
     ``x1' = -x1 + x2/2``, ``x2' = -0.4 x3``,
     ``x3' = x4 (cos(2 x1 + 1) - 1) - x1``, ``x4' = x4 ((cos(2 x1 + 1))^2 - 1) - x3``,

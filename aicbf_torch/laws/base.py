@@ -72,6 +72,9 @@ class ObserverLaw(torch.optim.Optimizer):
             raise ConfigError(f"w_max (parameter projection radius) must be None or a finite number > 0, got {w_max!r}")
         if not alpha > 0:
             raise ConfigError(f"alpha (learning rate) must be > 0, got {alpha}")
+        if dt > 0 and sigma * dt >= 1:
+            raise ConfigError(f"sigma * dt = {sigma * dt:g} >= 1 would flip the weights' sign each step; "
+                              f"use sigma < 1 / dt = {1 / dt:g}")
         if not dt > 0:
             raise ConfigError(f"dt (control step) must be > 0, got {dt}")
         if not delta_th >= 0:
@@ -210,6 +213,7 @@ class ObserverLaw(torch.optim.Optimizer):
             grads = [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads, strict=True)]
             self._apply(params, grads, mask, rate)
             iterations += mask.long()
+        self._modify(group)
         with torch.enable_grad():
             J_after = closure().detach()
         return LawStepResult(J0, J_after, iterations)

@@ -1,4 +1,4 @@
-"""Estimators of the measured output's derivative ``y'`` (method.md §2 [choice])."""
+"""Estimators of the measured output's derivative ``y'`` ([choice], docs/paper-mapping.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The static-gradient baseline of the paper's refs. [26, 27] (method.md §2)."""
+"""The static-gradient baseline of the paper's refs. [26, 27] (docs/paper-mapping.md)."""
 
 from __future__ import annotations
 

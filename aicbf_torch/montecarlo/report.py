@@ -16,29 +16,31 @@ def summarise(rows: list[dict], modes: list[str]) -> dict:
         by_mode[row["mode"]].append(row)
     doc: dict = {"modes": {m: aggregate(sorted(by_mode[m], key=lambda r: r["seed"])) for m in modes if by_mode[m]}}
     if "oracle" in by_mode:
-        oracle_hits = {r["seed"] for r in by_mode["oracle"] if r["metrics"]["collisions"]}
+        oracle_safe = {r["seed"] for r in by_mode["oracle"] if not r["metrics"]["collisions"]}
         doc["versus_oracle"] = {
-            m: _beyond_oracle(by_mode[m], oracle_hits) for m in modes if m != "oracle" and by_mode[m]
+            m: _beyond_oracle(by_mode[m], oracle_safe) for m in modes if m != "oracle" and by_mode[m]
         }
     return doc
 
 
-def _beyond_oracle(rows: list[dict], oracle_hits: set[int]) -> dict:
-    """Collisions of a mode in scenarios the oracle passes safely, with the estimate errors at the collision."""
+def _beyond_oracle(rows: list[dict], oracle_safe: set[int]) -> dict:
+    """Collisions of a mode in scenarios the oracle ran and passed safely, with the estimate errors at the collision."""
     cases = []
     for r in rows:
-        if r["metrics"]["collisions"] and r["seed"] not in oracle_hits:
+        if r["metrics"]["collisions"] and r["seed"] in oracle_safe:
             for cause in r["metrics"]["collision_causes"]:
                 cases.append(dict(seed=r["seed"], **cause))
     pos = sorted(c["position_error"] for c in cases)
     vel = sorted(c["velocity_error"] for c in cases)
-    covered = sum(1 for c in cases if c["margin"] >= c["position_error"])
+    covered = sum(1 for c in cases if c["margin"] >= c["position_error"] and "velocity_bound" not in c)
     return {
         "scenarios": len({c["seed"] for c in cases}),
         "collisions": len(cases),
         "median_position_error_at_collision": pos[len(pos) // 2] if pos else None,
         "median_velocity_error_at_collision": vel[len(vel) // 2] if vel else None,
         "margin_covered_position_error": covered,
+        "bounds_held": sum(1 for c in cases if "velocity_bound" in c and c["velocity_error"] <= c["velocity_bound"]
+                           and c["acceleration_error"] <= c["acceleration_bound"]),
         "cases": cases,
     }
 
@@ -51,12 +53,18 @@ def _fmt(v: object, digits: int = 3) -> str:
     return str(v)
 
 
+def _validity(a: dict) -> str:
+    if a["bound_validity"] is None:
+        return "-"
+    return f"{100 * a['bound_validity']:.2f} % (min {100 * a['bound_validity_min']:.2f} %)"
+
+
 def markdown(doc: dict, title: str, command: str) -> str:
     """The Monte Carlo table as markdown (one row per mode)."""
     lines = [f"### {title}", "", f"`{command}`", "",
              "| mode | scenarios | collision rate [95% CI] | goal rate | median time to goal [s] | "
              "min distance q05 / median [m] | own barrier < -tol (scenarios) | QP failures | relaxed steps | "
-             "bound validity |",
+             "bound validity: mean (min) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for mode, a in doc["modes"].items():
         lo, hi = a["collision_ci95"]
@@ -66,16 +74,19 @@ def markdown(doc: dict, title: str, command: str) -> str:
             f"{100 * a['goal_rate']:.1f} % | {_fmt(a['median_time_to_goal'])} | {_fmt(q.get('q05'))} / "
             f"{_fmt(q.get('median'))} | {'-' if mode == 'none' else a['scenarios_with_own_barrier_negative']} | "
             f"{a['qp_failures']} | "
-            f"{a['relaxed_steps']} | {_fmt(a['bound_validity'])} |")
+            f"{a['relaxed_steps']} | {_validity(a)} |")
     vs = doc.get("versus_oracle")
     if vs:
         lines += ["", "Collisions where the oracle is collision-free, with the estimate errors at the first collision:",
                   "", "| mode | scenarios | collisions | median position error [m] | median velocity error [m/s] | "
                   "margin >= position error |", "|---|---|---|---|---|---|"]
         for mode, v in vs.items():
+            robust = mode in ("raicbf", "rcbf")
+            covered = ("-" if mode == "none" else
+                       f"bounds held: {v['bounds_held']}" if robust else str(v["margin_covered_position_error"]))
             lines.append(f"| {mode} | {v['scenarios']} | {v['collisions']} | "
-                         f"{_fmt(v['median_position_error_at_collision'])} | "
-                         f"{_fmt(v['median_velocity_error_at_collision'])} | {v['margin_covered_position_error']} |")
+                         f"{'0 (measured)' if robust else _fmt(v['median_position_error_at_collision'])} | "
+                         f"{_fmt(v['median_velocity_error_at_collision'])} | {covered} |")
     return "\n".join(lines) + "\n"
 
 

@@ -85,10 +85,17 @@ def run_chunk(chunk: Chunk) -> list[dict]:
     notes = sorted({str(w.message).split(";")[0] for w in caught})
     rows = []
     for seed, summary in zip(chunk.seeds, result.summaries, strict=True):
-        rows.append(dict(family=chunk.family, seed=seed, mode=chunk.mode, T=chunk.T,
+        rows.append(dict(family=chunk.family, seed=seed, mode=chunk.mode, T=chunk.T, settings=dict(chunk.overrides),
                          metrics={k: summary[k] for k in ROW_KEYS},
                          batch_wall_time_s=wall, batch_size=len(chunk.seeds), warnings=notes))
     return rows
+
+
+RESERVED = ("seed", "mode", "T", "record_every", "batch", "batch_jitter")
+"""Settings the Monte Carlo sets itself (``--seeds``, ``--modes``, ``--T``); ``--set`` may not name them."""
+MONTECARLO_DEFAULTS = {"controller.on_nonfinite": "fallback"}
+"""Where a Monte Carlo differs from a single run: a barrier row holding NaN in one scenario applies the
+fallback there (counted in ``qp_failures``) instead of stopping the whole batch."""
 
 
 def _chunks(family: str, seeds: Sequence[int], modes: Sequence[str], T: float, overrides: dict, chunk_size: int,
@@ -136,7 +143,8 @@ def run_montecarlo(
         family: a seeded family (``random``, ``random-N``, ``maneuver``, each also ``/full-output``).
         seeds, modes: what to run (modes from :data:`aicbf_torch.scenarios.MODES`).
         T: the duration of every run [s].
-        overrides: dotted settings applied to every scenario.
+        overrides: dotted settings applied to every scenario (not ``RESERVED`` ones); a rerun into the
+            same folder resumes only rows of the same family, ``T`` and settings.
         workers: processes (``local``) or concurrent tasks (``ray``).
         chunk_size: scenarios per batched run (default: the seeds split evenly over the workers,
             at most 250 per run).
@@ -156,14 +164,22 @@ def run_montecarlo(
         raise ConfigError(f"workers must be a positive integer, got {workers!r}")
     if not (isinstance(T, (int, float)) and math.isfinite(T) and T > 0):
         raise ConfigError(f"T must be a finite number > 0, got {T!r}")
-    overrides = dict(overrides or {})
+    reserved = sorted(set(overrides or {}) & set(RESERVED))
+    if reserved:
+        raise ConfigError(f"setting(s) {reserved} are set by the Monte Carlo itself; use --seeds, --modes and --T")
+    if chunk_size is not None and (isinstance(chunk_size, bool) or int(chunk_size) != chunk_size or chunk_size < 1):
+        raise ConfigError(f"chunk_size must be a positive integer, got {chunk_size!r}")
+    overrides = {**MONTECARLO_DEFAULTS, **(overrides or {})}
     from ..scenarios import get_scenario
 
     get_scenario(family, seed=int(seeds[0]), mode=modes[0], T=T, **overrides)  # refuse bad settings up front
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "results.jsonl"
-    done = {(r["seed"], r["mode"]) for r in read_results(path) if r.get("family") == family and r.get("T") == T}
+    def same_run(r: dict) -> bool:
+        return r.get("family") == family and r.get("T") == T and r.get("settings", {}) == overrides
+
+    done = {(r["seed"], r["mode"]) for r in read_results(path) if same_run(r)}
     todo_modes = {m: [s for s in seeds if (s, m) not in done] for m in modes}
     size = chunk_size or max(1, min(250, math.ceil(len(seeds) / workers)))
     chunks = [c for m in modes for c in _chunks(family, todo_modes[m], [m], T, overrides, size, record_every)]
@@ -188,8 +204,7 @@ def run_montecarlo(
             for fut in as_completed(futures):
                 record(futures[fut], fut.result())
     wanted = set(seeds)
-    return [r for r in read_results(path) if r.get("family") == family and r.get("T") == T
-            and r["seed"] in wanted and r["mode"] in modes]
+    return [r for r in read_results(path) if same_run(r) and r["seed"] in wanted and r["mode"] in modes]
 
 
 def _run_ray(chunks: list[Chunk], workers: int, record: Callable[[Chunk, list[dict]], None]) -> None:

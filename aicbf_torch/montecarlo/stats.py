@@ -36,7 +36,7 @@ def aggregate(rows: list[dict]) -> dict:
     collided = sum(1 for r in rows if r["metrics"]["collisions"])
     reached = sum(1 for r in rows if r["metrics"]["reached_goal"])
     times = [r["metrics"]["time_to_goal"] for r in rows if r["metrics"]["time_to_goal"] is not None]
-    validity = [r["metrics"]["bound_validity"] for r in rows]
+    validity = [r["metrics"]["bound_validity"] for r in rows if r["metrics"]["bound_validity"] is not None]
     return {
         "scenarios": n,
         "collisions": collided,
@@ -47,6 +47,8 @@ def aggregate(rows: list[dict]) -> dict:
         "median_time_to_goal": statistics.median(times) if times else None,
         "min_distance_quantiles": _quantiles([r["metrics"]["min_true_distance"] for r in rows]),
         "bound_validity": statistics.fmean(validity) if validity else None,
+        "bound_validity_min": min(validity) if validity else None,
+        "scenarios_bound_below_99": sum(1 for v in validity if v < 0.99),
         "own_barrier_negative_steps": sum(r["metrics"]["own_barrier_negative_steps"] for r in rows),
         "scenarios_with_own_barrier_negative": sum(1 for r in rows if r["metrics"]["own_barrier_negative_steps"]),
         "qp_failures": sum(r["metrics"]["qp_failures"] for r in rows),

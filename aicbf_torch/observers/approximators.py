@@ -72,7 +72,7 @@ def _generator(seed: int) -> torch.Generator:
 class LinearInW(Approximator):
     """The paper's network ``W^T phi(zhat)`` with ``phi(zhat) = act(V s(zhat) + b)``.
 
-    ``V (l, n)`` and ``b (l,)`` are fixed random features (a [choice] of method.md §2), shared by
+    ``V (l, n)`` and ``b (l,)`` are fixed random features (a [choice], docs/paper-mapping.md), shared by
     all agents; ``s(zhat) = (zhat - input_offset) / input_scale`` normalises the input. Only
     ``W (B, N, l, n)`` adapts, starting at zero.
     """

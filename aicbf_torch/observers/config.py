@@ -12,7 +12,7 @@ from .approximators import build_approximator
 from .bank import ObserverBank
 
 # The paper's observer matrix (Sect. 5), state [px, py, vx, vy]: block [[-1, 2], [-1, -3]] acts on
-# (px, vx) and block [[-10, 12], [-7, -4]] on (py, vy)  [choice of method.md §5].
+# (px, vx) and block [[-10, 12], [-7, -4]] on (py, vy)  [choice], docs/paper-mapping.md.
 PAPER_A = [
     [-1.0, 0.0, 2.0, 0.0],
     [0.0, -10.0, 0.0, 12.0],

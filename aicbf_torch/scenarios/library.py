@@ -19,7 +19,7 @@ from .config import ExternalConfig, ScenarioConfig
 
 SCENARIOS: Registry[Callable[[], ScenarioConfig]] = Registry("scenario")
 
-# The paper's Sect. 5 starts; the goals and gains are the project's [choice] (method.md §5).
+# The paper's Sect. 5 starts; the goals and gains are the project's [choice] (docs/paper-mapping.md).
 PAPER_Z0 = [[10.2, 4.0, 0.0, 0.0], [8.5, 6.0, 0.0, 0.0], [14.0, 7.0, 0.0, 0.0], [9.5, 8.5, 0.0, 0.0]]
 PAPER_GOALS = [[11.2, 9.5], [13.5, 4.0], [9.0, 5.0], [12.5, 6.0]]
 PAPER_SWIRL = [0.15, -0.1, 0.1, -0.15]

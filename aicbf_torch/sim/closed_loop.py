@@ -103,10 +103,14 @@ def build_simulation(
         bank: a ready observer bank (e.g. loaded from a checkpoint) whose weights warm-start the
             run; its estimates are reset to the scenario's initial estimates.
         scenarios: a batch of distinct scenarios (see :func:`batch_scenarios`), one per batch entry,
-            that differ from ``config`` only in their geometry and external dynamics.
+            that differ from ``config`` only in their geometry and external dynamics (checked).
     """
     if scenarios is not None:
+        batch_scenarios([config.replace(batch=1), *scenarios])  # the settings must agree with config's
         config = batch_scenarios(scenarios)
+    if barrier is not None and config.mode in ROBUST_MODES:
+        raise ConfigError(f"mode {config.mode!r} builds its own robust position rows and takes no user barrier; "
+                          "pass the barrier with mode 'aicbf', 'cbf' or 'oracle'")
     dtype, device = config.torch_dtype, torch.device(config.device)
     B, N = config.batch, config.n_agents
     ext_cfg = config.external
@@ -445,7 +449,7 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
             result = controller.step_robust(x, rsig)
             err_v = torch.linalg.vector_norm(z[..., vel_sel] - rsig.v_hat, dim=-1)  # (B, N)
             err_a = torch.linalg.vector_norm(z_dot[..., vel_sel] - rsig.a_hat, dim=-1)  # (B, N)
-            metrics.update_bounds(err_v <= rsig.eps_v + 1e-9, err_a <= rsig.eps_a + 1e-9, rsig.learned)
+            metrics.update_bounds(err_v <= rsig.eps_v + 1e-9, err_a <= rsig.eps_a + 1e-9, rsig.model_predictor)
             bounds = (rsig.eps_v, rsig.eps_a, err_v, err_a)
         else:
             signals = source(t=t, z=z, z_dot=z_dot, y=y, y_dot=y_dot, zhat=zhat, zhat_dot=zhat_dot, ytilde=ytilde,
@@ -538,7 +542,9 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
             agent_names=cfg.external.names or [f"UAV-{i + 1}" for i in range(cfg.n_agents)],
         ),
     )
-    summaries = metrics.summaries(cfg, record, wall_time_s=wall, configs=sim.configs)
+    summaries = metrics.summaries(cfg, record, wall_time_s=wall, configs=sim.configs,
+                                  uses_margin=controller.barrier.produces_rows and not sim.drop_margin
+                                  and controller.barrier.uses_margin and robust is None)
     for summary, count in zip(summaries, per_scenario_nonfinite.tolist(), strict=True):
         summary["nonfinite_rows_steps"] = int(count)
     return SimulationResult(cfg, record, summaries, bank, sim.law, wall)

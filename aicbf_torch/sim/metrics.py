@@ -29,7 +29,7 @@ class RunningMetrics:
         self.max_real_eig = torch.full((batch, n_agents), -math.inf, **opts)
         self.valid_v = torch.zeros(batch, n_agents, **opts)
         self.valid_a = torch.zeros(batch, n_agents, **opts)
-        self.learned_a = torch.zeros(batch, n_agents, **opts)
+        self.model_a = torch.zeros(batch, n_agents, **opts)
         self.safety_radius = float(safety_radius)
         self.first_collision = torch.full((batch, n_agents), math.inf, **opts)  # first time below the radius
         self.max_delta = torch.full((batch,), -math.inf, **opts)
@@ -88,18 +88,19 @@ class RunningMetrics:
             self.own_barrier_negative += (h_est < -OWN_BARRIER_TOL).any(-1)
         self.steps += 1
 
-    def _bound_summary(self, b: int) -> dict:
-        """``bound_validity`` (the fraction of steps where the barrier's error bound held on the true states:
-        the robust modes' velocity and acceleration bounds, else the margin) and the per-bound details."""
+    def _bound_summary(self, b: int, uses_margin: bool) -> dict:
+        """``bound_validity``: the fraction of steps where the error bound the controller's rows rely on held
+        on the true states (the robust modes' velocity and acceleration bounds, the margin of a barrier that
+        reads one; ``None`` where the rows rely on no bound), with the per-bound details."""
         if not self.bound_steps:
-            return dict(bound_validity=float(self.margin_valid[b].mean() / self.steps))
+            return dict(bound_validity=float(self.margin_valid[b].mean() / self.steps) if uses_margin else None)
         v = _bound_fraction(self.valid_v[b], self.bound_steps)
         a = _bound_fraction(self.valid_a[b], self.bound_steps)
         return dict(
             bound_validity=float(min(min(v), min(a))),
             bound_validity_velocity=v,
             bound_validity_acceleration=a,
-            learned_bound_fraction=_bound_fraction(self.learned_a[b], self.bound_steps),
+            model_predictor_fraction=_bound_fraction(self.model_a[b], self.bound_steps),
         )
 
     def update_stability(self, jacobian: torch.Tensor) -> None:
@@ -107,18 +108,19 @@ class RunningMetrics:
         eig = torch.linalg.eigvals(jacobian.detach()).real.amax(-1).to(self.max_real_eig.dtype)  # (B, N)
         torch.maximum(self.max_real_eig, eig, out=self.max_real_eig)
 
-    def update_bounds(self, valid_v: torch.Tensor, valid_a: torch.Tensor, learned: torch.Tensor) -> None:
+    def update_bounds(self, valid_v: torch.Tensor, valid_a: torch.Tensor, model: torch.Tensor) -> None:
         """Fold one step of the robust modes' bounds in: whether each held on the true states ``(B, N)``
-        and whether the learned acceleration bound was used."""
+        and whether the learned observer model was the acceleration predictor."""
         self.valid_v += valid_v
         self.valid_a += valid_a
-        self.learned_a += learned
+        self.model_a += model
         self.bound_steps += 1
 
     def summaries(self, cfg, record, wall_time_s: float, configs: list | None = None,
-                  counters: dict | None = None) -> list[dict]:
+                  uses_margin: bool = True) -> list[dict]:
         """One JSON-able summary per scenario (see docs/reproduction.md for the keys); ``configs`` are
-        the batch's per-scenario configs (default ``cfg`` for every entry)."""
+        the batch's per-scenario configs (default ``cfg`` for every entry); ``uses_margin`` whether the
+        controller's rows read the estimation margin."""
         pos = list(record.position_indices)
         cfgs = configs or [cfg] * cfg.batch
         names = record.meta.get("agent_names") or [f"UAV-{i + 1}" for i in range(cfg.n_agents)]
@@ -161,7 +163,7 @@ class RunningMetrics:
                     final_est_error=(record.z[-1, b] - record.zhat[-1, b]).norm(dim=-1).tolist(),
                     margin_validity=float(self.margin_valid[b].mean() / self.steps),
                     margin_validity_full_state=float(self.margin_valid_full[b].mean() / self.steps),
-                    **self._bound_summary(b),
+                    **self._bound_summary(b, uses_margin),
                     observer_max_real_eig=self.max_real_eig[b].tolist(),
                     goal_blocked_by=[names[i] for i in blocked_goals(cfgs[b], pos)],
                     time_to_goal=time_to_goal(record, b, cfg.goal_tolerance),
@@ -212,7 +214,14 @@ def collision_causes(record, b: int, first_collision: list[float], names: list[s
             continue
         k = int(torch.argmin((record.t - t).abs()))
         err = record.z[k, b, i] - record.zhat[k, b, i]
-        out.append(dict(agent=names[i], index=i, t=float(t), position_error=float(err[pos].norm()),
-                        velocity_error=float(err[vel].norm()) if vel else 0.0,
-                        margin=float(record.margin[k, b, i]), own_barrier=float(record.h_est[k, b, i])))
+        cause = dict(agent=names[i], index=i, t=float(t), position_error=float(err[pos].norm()),
+                     velocity_error=float(err[vel].norm()) if vel else 0.0,
+                     margin=float(record.margin[k, b, i]), own_barrier=float(record.h_est[k, b, i]))
+        if record.bound_v is not None and math.isfinite(float(record.bound_v[k, b, i])):
+            # the robust rows read measured positions and bounded velocity / acceleration estimates
+            cause.update(position_error=0.0, velocity_error=float(record.error_v[k, b, i]),
+                         velocity_bound=float(record.bound_v[k, b, i]),
+                         acceleration_error=float(record.error_a[k, b, i]),
+                         acceleration_bound=float(record.bound_a[k, b, i]))
+        out.append(cause)
     return out

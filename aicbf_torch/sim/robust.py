@@ -17,8 +17,8 @@ measured velocities, or the second difference of the positions). Each predictor'
 the next measured acceleration gives its envelope ``gain * max(residuals over the last
 robust.window s) + robust.floor``; per agent and step the predictor with the smaller envelope is
 used, and the prior ``ahat = 0``, ``eps_a = a_max`` whenever both envelopes exceed it or fewer than
-``robust.warmup`` residuals exist: learning only ever tightens the bound. ``learned`` marks where the
-observer model was chosen (with positions only, law (19) leaves the model's velocity rows
+``robust.warmup`` residuals exist: learning only ever tightens the bound. ``model_predictor`` marks
+where the observer model was chosen (with positions only, law (19) leaves the model's velocity rows
 unadapted, so the hold usually wins). Every bound's validity on the true states is counted by the
 simulator.
 """
@@ -43,14 +43,15 @@ last measured acceleration; per agent and step the one with the smaller learned 
 @dataclass
 class RobustSignals:
     """``p (B, N, k)`` measured positions; ``v_hat``, ``a_hat (B, N, k)``; ``eps_v``, ``eps_a (B, N)``;
-    ``learned (B, N)`` bool: the learned bound was used (``raicbf``)."""
+    ``model_predictor (B, N)`` bool: the learned observer model was the chosen acceleration predictor
+    (``raicbf``; elsewhere the hold of the measured acceleration, or the prior bound)."""
 
     p: torch.Tensor
     v_hat: torch.Tensor
     a_hat: torch.Tensor
     eps_v: torch.Tensor
     eps_a: torch.Tensor
-    learned: torch.Tensor
+    model_predictor: torch.Tensor
 
 
 def _selector(C: np.ndarray, indices: tuple[int, ...]) -> np.ndarray | None:
@@ -88,6 +89,12 @@ class RobustSource:
         self.Mp = torch.as_tensor(Mp, **opts)  # (k, p)
         self.Mv = None if Mv is None else torch.as_tensor(Mv, **opts)
         self.mode, self.bank, self.s, self.dt = mode, bank, settings, float(dt)
+        history = max(1, int(round(settings.window / dt)))
+        if mode == "raicbf" and settings.warmup > history:
+            raise ConfigError(
+                f"robust.warmup = {settings.warmup} residuals cannot fit the window of {settings.window} s "
+                f"({history} samples at dt = {dt}); raise robust.window or lower robust.warmup"
+            )
         self.pos, self.vel = list(position_indices), list(velocity_indices)
         self.reset()
 
@@ -128,7 +135,7 @@ class RobustSource:
             v, v_known = torch.zeros_like(p), False
         self._p.append(p.clone())
         a_hat, eps_a = torch.zeros_like(p), a_max
-        learned = torch.zeros_like(zeros, dtype=torch.bool)
+        chosen_model = torch.zeros_like(zeros, dtype=torch.bool)
         if self.mode == "raicbf" and v_known:
             measured = self._measured_acceleration(v)
             z_m = torch.zeros(*p.shape[:-1], self.bank.state_dim, dtype=p.dtype, device=p.device)
@@ -139,10 +146,11 @@ class RobustSource:
             if measured is not None:
                 for name, old in self._prediction.items():
                     self._residuals[name].append(torch.linalg.vector_norm(measured - old, dim=-1))
-            # what each predictor says of the acceleration the next measurement will show
-            self._prediction = {k: (0.5 * (a + predictions["model"]) if k == "model" and self.Mv is not None else a)
-                                for k, a in predictions.items()}
-            best_bound, best_pred, best_model = a_max, a_hat, learned
+            # what each predictor says of the acceleration the next measurement will show: with measured
+            # velocities that is the mean over the coming step, which the model predicts by its current value
+            # (its mean over the step would need the state at the next sample)
+            self._prediction = dict(predictions)
+            best_bound, best_pred, best_model = a_max, a_hat, chosen_model
             for name in PREDICTORS:
                 hist = self._residuals[name]
                 if len(hist) < s.warmup or name not in predictions:
@@ -152,7 +160,7 @@ class RobustSource:
                 best_bound = torch.where(better, envelope, best_bound)
                 best_pred = torch.where(better.unsqueeze(-1), predictions[name], best_pred)
                 best_model = torch.where(better, torch.full_like(better, name == "model"), best_model)
-            a_hat, eps_a, learned = best_pred, best_bound, best_model
+            a_hat, eps_a, chosen_model = best_pred, best_bound, best_model
         self._v_last = v.clone() if v_known else None
         if self.Mv is not None:
             eps_v = zeros
@@ -160,4 +168,4 @@ class RobustSource:
             eps_v = 0.5 * dt * (torch.linalg.vector_norm(a_hat, dim=-1) + eps_a)
         else:
             eps_v = torch.full_like(zeros, s.v0_max)
-        return RobustSignals(p, v, a_hat, eps_v, eps_a, learned)
+        return RobustSignals(p, v, a_hat, eps_v, eps_a, chosen_model)

@@ -1,4 +1,4 @@
-"""What the barrier rows read each step, with the true time derivatives of every part.
+"""What the barrier rows read each step, with the time derivative of every part.
 
 A barrier ``h(x, zhat, margin)`` of relative degree 2 is enforced through
 ``psi = h' + alpha1(h)``, whose row needs ``zhat''`` and ``margin''`` as well as ``zhat'`` and
@@ -8,19 +8,23 @@ A barrier ``h(x, zhat, margin)`` of relative degree 2 is enforced through
   held over the coming step; ``zhat''`` is that field's derivative along itself,
   ``zhat'' = (A_c + dN/dzhat) zhat' + H y' + dN/dtheta theta'``, a Jacobian-vector product through
   any network (``torch.func.jvp``), with ``y'`` the law's output-derivative estimate and ``theta'``
-  the learning law's parameter rate (its update over the step divided by ``dt``). Without the last
+  the learning law's parameter rate (its update over the step divided by ``dt``). The weights are in
+  fact held between samples and jump at each one; the law's rate stands for the next jump, so this
+  is the derivative of the sampled observer, not of the field with frozen weights. Without the last
   term the rows would chase the acceleration the field has between two weight updates, which the
   next update undoes (measured on ``paper/full-output``: ``|zhat''|`` about 25 m/s^2 against true
   accelerations near 1). The margin
   ``|ytilde| / sqrt(gamma)`` is a sampled signal: its rate and its second rate are the backward
-  first and second differences of its samples (zero until two, resp. three, samples exist). The
+  first and second differences of its samples (zero until two, resp. three, samples exist), which
+  lag by half a step and a step. The
   instantaneous rate ``ytilde . ytilde' / |ytilde|`` at the freshly updated field is not used:
   the learned field is stiff against the control step, so that rate describes the first instant
   of the step, not the step (measured: -0.23 against a real -0.011 per second on
   ``paper-same-goal/full-output``).
 - **Oracle** (mode ``oracle``): the true external states ``z``, their true rates ``z' = F(z, t)``
   and ``z'' = dF/dz z' + dF/dt`` (a JVP through the simulator's external dynamics), margin zero.
-  It is the upper bound of what any estimator allows.
+  It is the upper bound of what any estimator allows *with these rows* (the robust rows of
+  ``raicbf`` are more conservative and can avoid contacts the oracle's exact rows graze).
 """
 
 from __future__ import annotations
