@@ -394,9 +394,12 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
     steps = cfg.steps
     controller.reset()
     sim.derivative.reset()
-    needs_rates = sim.law is not None and controller.barrier.relative_degree == 2 and cfg.mode != "oracle"
+    needs_rates = (sim.law is not None and controller.barrier.relative_degree == 2
+                   and cfg.mode not in ("oracle", *ROBUST_MODES))  # only the estimate rows read theta'
+
     learned_named = [(n, p) for n, p in bank.approximator.named_parameters() if p.requires_grad] if needs_rates else []
     learned = [p for _, p in learned_named]
+    use_margin = controller.barrier.produces_rows and controller.barrier.uses_margin and not sim.drop_margin
     source = SignalSource(
         mode=cfg.mode,
         bank=bank,
@@ -404,7 +407,7 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
         relative_degree=controller.barrier.relative_degree,
         gamma=gamma,
         dt=cfg.dt,
-        use_margin=not sim.drop_margin and controller.barrier.uses_margin,
+        use_margin=use_margin,
         margin_rate=controller.config.margin_rate,
     )
     metrics = RunningMetrics(cfg.batch, cfg.n_agents, like=x, safety_radius=cfg.safety_radius)
@@ -543,8 +546,7 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
         ),
     )
     summaries = metrics.summaries(cfg, record, wall_time_s=wall, configs=sim.configs,
-                                  uses_margin=controller.barrier.produces_rows and not sim.drop_margin
-                                  and controller.barrier.uses_margin and robust is None)
+                                  uses_margin=use_margin and robust is None)
     for summary, count in zip(summaries, per_scenario_nonfinite.tolist(), strict=True):
         summary["nonfinite_rows_steps"] = int(count)
     return SimulationResult(cfg, record, summaries, bank, sim.law, wall)
