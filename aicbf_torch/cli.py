@@ -157,9 +157,10 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
         print(f"updated the {args.family} table of {args.update}")
     for mode, a in doc["modes"].items():
         lo, hi = a["collision_ci95"]
+        t_goal = a["median_time_to_goal"]
         print(f"{mode:8s} scenarios={a['scenarios']} collision_rate={100 * a['collision_rate']:.1f}% "
               f"[{100 * lo:.1f}, {100 * hi:.1f}] goal_rate={100 * a['goal_rate']:.1f}% "
-              f"median_time_to_goal={a['median_time_to_goal']}")
+              f"median_time_to_goal={'-' if t_goal is None else f'{t_goal:.3g} s'}")
     print(f"wrote {out}/results.jsonl, montecarlo.json, montecarlo.md, montecarlo.png")
     return 0
 
@@ -187,8 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     mc = sub.add_parser("montecarlo", help="seeded scenarios of a family in every mode, against the oracle")
     mc.add_argument("family", help="random, random-N, maneuver, maneuver-N (each also /full-output)")
-    mc.add_argument("--seeds", default="0:100", help="A:B (A to B-1), A-B or a comma list (default 0:100)")
-    mc.add_argument("--modes", default="none,cbf,aicbf,oracle", help="comma list (default none,cbf,aicbf,oracle)")
+    mc.add_argument("--seeds", default="0:100",
+                    help="A:B (A to B-1), A-B (A to B inclusive) or a comma list (default 0:100)")
+    mc.add_argument("--modes", default=",".join(MODES), help=f"comma list (default {','.join(MODES)})")
     mc.add_argument("--T", type=float, default=15.0, help="duration of every run [s] (default 15)")
     mc.add_argument("--out", type=Path, help="output folder (default runs/montecarlo/<family>)")
     mc.add_argument("--set", action="append", metavar="KEY=VALUE", help="a setting for every scenario")

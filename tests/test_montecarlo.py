@@ -76,3 +76,9 @@ def test_montecarlo_resumes_only_rows_of_the_same_settings(tmp_path):
     other = run_montecarlo("random-2", [1], ["oracle"], tmp_path, T=0.3, overrides={"controller.r_min": 0.6})
     assert len(first) == len(other) == 1 and first[0]["settings"] != other[0]["settings"]
     assert len(read_results(tmp_path / "results.jsonl")) == 2
+
+
+def test_duplicate_seeds_and_modes_count_once(tmp_path):
+    rows = run_montecarlo("random-2", [1, 1, 2], ["none", "none"], tmp_path, T=0.2)
+    assert sorted((r["seed"], r["mode"]) for r in rows) == [(1, "none"), (2, "none")]
+    assert len(read_results(tmp_path / "results.jsonl")) == 2

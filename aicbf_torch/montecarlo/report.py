@@ -62,6 +62,9 @@ def _validity(a: dict) -> str:
 def markdown(doc: dict, title: str, command: str) -> str:
     """The Monte Carlo table as markdown (one row per mode)."""
     lines = [f"### {title}", "", f"`{command}`", "",
+             "Bound validity: the fraction of steps where the error bound a mode's rows rely on held on the true "
+             "states (the margin for `aicbf`, the velocity and acceleration bounds for `raicbf` and `rcbf`; "
+             "`-` where the rows rely on none).", "",
              "| mode | scenarios | collision rate [95% CI] | goal rate | median time to goal [s] | "
              "min distance q05 / median [m] | own barrier < -tol (scenarios) | QP failures | relaxed steps | "
              "bound validity: mean (min) |",

@@ -137,7 +137,8 @@ def run_montecarlo(
     record_every: int = 5,
     on_chunk: Callable[[Chunk, list[dict]], None] | None = None,
 ) -> list[dict]:
-    """Run ``family`` for every seed and mode; append rows to ``out_dir/results.jsonl``; return all rows.
+    """Run ``family`` for every seed and mode; append rows to ``out_dir/results.jsonl``; return one row per
+    (seed, mode), including rows a previous run of the same settings wrote there (resumed, not rerun).
 
     Args:
         family: a seeded family (``random``, ``random-N``, ``maneuver``, each also ``/full-output``).
@@ -151,6 +152,9 @@ def run_montecarlo(
         record_every: record decimation of each run (metrics use every step).
     """
     from ..scenarios import MODES, family_of
+
+    seeds = list(dict.fromkeys(int(s) for s in seeds))  # each seed and mode once, in the given order
+    modes = list(dict.fromkeys(modes))
 
     if family_of(family) is None:
         raise ConfigError(f"{family!r} is not a seeded family; use random, random-N, maneuver or maneuver-N "
@@ -204,7 +208,9 @@ def run_montecarlo(
             for fut in as_completed(futures):
                 record(futures[fut], fut.result())
     wanted = set(seeds)
-    return [r for r in read_results(path) if same_run(r) and r["seed"] in wanted and r["mode"] in modes]
+    latest = {(r["seed"], r["mode"]): r for r in read_results(path)
+              if same_run(r) and r["seed"] in wanted and r["mode"] in modes}  # one row per (seed, mode)
+    return list(latest.values())
 
 
 def _run_ray(chunks: list[Chunk], workers: int, record: Callable[[Chunk, list[dict]], None]) -> None:
