@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import typing
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,6 +16,7 @@ from ..control.config import ControllerConfig, RobustConfig
 from ..exceptions import ConfigError
 from ..observers.bank import ObserverBank
 from ..observers.config import LawConfig, ObserverConfig
+from .coerce import coerce_setting
 
 MODES = ("none", "cbf", "aicbf", "oracle", "raicbf", "rcbf")
 """``none``: nominal control only; ``cbf``: the barrier on the estimates without margin; ``aicbf``: with the
@@ -164,43 +166,41 @@ class ScenarioConfig:
     def with_overrides(self, overrides: dict[str, Any]) -> ScenarioConfig:
         """A copy with dotted keys set, e.g. ``{"law.alpha": 2.0, "controller.r_min": 0.4}``.
 
-        Unknown keys are refused with the key named; values are checked by the dataclasses.
+        Unknown keys are refused with the key named; each value is coerced to its field's declared
+        type (:func:`~aicbf_torch.scenarios.coerce.coerce_setting`: finite numbers, per-agent lists where
+        the field allows them) and then checked by the dataclasses.
         """
         cfg = copy.deepcopy(self)
         for key, value in overrides.items():
             target: Any = cfg
             parts = key.split(".")
-            for part in parts[:-1]:
+            for depth, part in enumerate(parts[:-1]):
                 if not dataclasses.is_dataclass(target) or part not in _field_names(target):
-                    raise ConfigError(f"unknown setting {key!r}: {part!r} is not a section of {_where(target)}")
+                    where = ".".join(parts[:depth]) or "the scenario"
+                    raise ConfigError(f"unknown setting {key!r}: {part!r} is not a section of {where}; sections "
+                                      f"there: {', '.join(_sections(target)) or 'none'}")
                 target = getattr(target, part)
+                if not dataclasses.is_dataclass(target):
+                    raise ConfigError(f"unknown setting {key!r}: {'.'.join(parts[:depth + 1])!r} is a setting, "
+                                      "not a section; set it as a whole")
             leaf = parts[-1]
             if not dataclasses.is_dataclass(target) or leaf not in _field_names(target):
                 valid = ", ".join(sorted(_field_names(target))) if dataclasses.is_dataclass(target) else ""
                 raise ConfigError(f"unknown setting {key!r}; valid keys here: {valid}")
-            _check_kind(key, getattr(target, leaf), value)
-            setattr(target, leaf, value)
+            hint = typing.get_type_hints(type(target))[leaf]
+            setattr(target, leaf, coerce_setting(key, hint, value))
         return _revalidate(cfg)
-
-
-def _check_kind(key: str, current: Any, value: Any) -> None:
-    """Refuse a value of another kind than the setting's (a string for a number, a number for a flag)."""
-    if isinstance(current, bool) or isinstance(value, bool):
-        if isinstance(current, bool) != isinstance(value, bool) and current is not None:
-            raise ConfigError(f"setting {key!r} takes true or false, got {value!r}")
-        return
-    if isinstance(current, (int, float)) and not isinstance(value, (int, float)):
-        raise ConfigError(f"setting {key!r} takes a number (it is {current!r}), got {value!r}")
-    if isinstance(current, str) and not isinstance(value, str):
-        raise ConfigError(f"setting {key!r} takes a name (it is {current!r}), got {value!r}")
 
 
 def _field_names(obj: Any) -> set[str]:
     return {f.name for f in dataclasses.fields(obj)}
 
 
-def _where(obj: Any) -> str:
-    return type(obj).__name__
+def _sections(obj: Any) -> list[str]:
+    """The names of ``obj``'s fields that are themselves config sections (dataclasses)."""
+    if not dataclasses.is_dataclass(obj):
+        return []
+    return sorted(f.name for f in dataclasses.fields(obj) if dataclasses.is_dataclass(getattr(obj, f.name)))
 
 
 def _revalidate(cfg: ScenarioConfig) -> ScenarioConfig:
