@@ -121,3 +121,21 @@ def test_robust_settings_that_cannot_work_are_refused():
     with pytest.raises(ConfigError, match="takes no user barrier"):
         simulate(get_scenario("paper", mode="rcbf", T=0.05),
                  barrier=FunctionBarrier(lambda x, z, m: (x[:2] - z[:2]).norm() - 0.5, relative_degree=2))
+
+
+def test_bounds_and_robust_terms_reach_figures_and_tensorboard(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from aicbf_torch.experiment import run_experiment
+
+    out = tmp_path / "raicbf"
+    result = run_experiment(get_scenario("fig11/full-output", mode="raicbf", T=0.3), out)
+    assert (out / "fig_bounds.png").stat().st_size > 0
+    rec = result.record
+    assert bool(torch.isfinite(rec.robust_term).all()) and bool((rec.robust_term >= rec.bound_a).all())
+    acc = EventAccumulator(str(out / "tb"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    for group in ("bound_velocity", "error_velocity", "bound_acceleration", "error_acceleration",
+                  "row_worst_case_term"):
+        assert f"robust/{group}/agent_1" in tags, group

@@ -113,7 +113,8 @@ def _scalar_columns(record: SimulationRecord, b: int) -> dict[str, torch.Tensor]
     columns["qp_status"] = f64(record.qp_status[:, b])
     if record.bound_v is not None and bool(torch.isfinite(record.bound_a[:, b]).any()):
         for group, values in (("bound_velocity", record.bound_v), ("error_velocity", record.error_v),
-                              ("bound_acceleration", record.bound_a), ("error_acceleration", record.error_a)):
+                              ("bound_acceleration", record.bound_a), ("error_acceleration", record.error_a),
+                              ("row_worst_case_term", record.robust_term)):
             v = f64(values[:, b])
             for i in range(v.shape[1]):
                 columns[f"robust/{group}/agent_{i + 1}"] = v[:, i]

@@ -424,7 +424,7 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
     robust = None
     vel_sel = list(controller.config.velocity_indices)
     unbounded = x.new_full((cfg.batch, cfg.n_agents), math.nan)  # (B, N): no robust bound in this mode
-    bounds = (unbounded,) * 4
+    bounds = (unbounded,) * 5
     if cfg.mode in ROBUST_MODES:
         robust = RobustSource(mode=cfg.mode, bank=bank, settings=cfg.robust,
                               position_indices=controller.config.position_indices,
@@ -453,7 +453,9 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
             err_v = torch.linalg.vector_norm(z[..., vel_sel] - rsig.v_hat, dim=-1)  # (B, N)
             err_a = torch.linalg.vector_norm(z_dot[..., vel_sel] - rsig.a_hat, dim=-1)  # (B, N)
             metrics.update_bounds(err_v <= rsig.eps_v + 1e-9, err_a <= rsig.eps_a + 1e-9, rsig.model_predictor)
-            bounds = (rsig.eps_v, rsig.eps_a, err_v, err_a)
+            # the rows' worst-case terms: -eps_a in psi' and -eps_v (psi) and -k1 eps_v (psi') through a(psi)
+            gains = controller.alpha1.gain + getattr(controller.class_k, "gain", 1.0)
+            bounds = (rsig.eps_v, rsig.eps_a, err_v, err_a, rsig.eps_a + gains * rsig.eps_v)
         else:
             signals = source(t=t, z=z, z_dot=z_dot, y=y, y_dot=y_dot, zhat=zhat, zhat_dot=zhat_dot, ytilde=ytilde,
                              param_rates=param_rates)
@@ -494,6 +496,7 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
                 bound_a=bounds[1],
                 error_v=bounds[2],
                 error_a=bounds[3],
+                robust_term=bounds[4],
             )
             for name in RECORDED_TENSORS:
                 value = sample[name]
@@ -571,6 +574,7 @@ RECORDED = (
     "bound_a",
     "error_v",
     "error_a",
+    "robust_term",
 )
 RECORDED_TENSORS = RECORDED[1:]
 

@@ -32,7 +32,10 @@ class SimulationRecord:
         x_goal: ``(B, n)`` destination; ``position_indices``: position entries of the state.
         meta: JSON-able facts of the run (scenario, mode, safety_radius, dt, ...).
         bound_v, bound_a: ``(K, B, N)`` the robust modes' bounds on the external velocity and
-            acceleration errors (NaN in the other modes); error_v, error_a: the true errors they bound.
+            acceleration errors (NaN in the other modes); error_v, error_a: the true errors they bound;
+            robust_term: what the bounds cost each row, ``eps_a + (k1 + k) eps_v`` (subtracted from the
+            row's input-free part, with ``k1``, ``k`` the inner and outer class-K gains; the bounded
+            curvature term can cost a little more).
     """
 
     t: torch.Tensor
@@ -58,6 +61,7 @@ class SimulationRecord:
     bound_a: torch.Tensor | None = None
     error_v: torch.Tensor | None = None
     error_a: torch.Tensor | None = None
+    robust_term: torch.Tensor | None = None
 
     @property
     def batch(self) -> int:
