@@ -4,20 +4,21 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from typing import Any
 
 
-def finite_json(value: Any) -> Any:
-    """``value`` with every NaN or infinite float replaced by ``None`` (dicts, lists and tuples walked)."""
+def json_clean(value: Any) -> Any:
+    """``value`` with non-finite floats replaced by ``None`` (strict JSON), tuples as lists, keys as strings."""
     if isinstance(value, float):
         return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: finite_json(v) for k, v in value.items()}
+    if isinstance(value, Mapping):
+        return {str(k): json_clean(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [finite_json(v) for v in value]
+        return [json_clean(v) for v in value]
     return value
 
 
 def dumps(value: Any, **options: Any) -> str:
-    """:func:`json.dumps` of :func:`finite_json` ``(value)`` with ``allow_nan=False``."""
-    return json.dumps(finite_json(value), allow_nan=False, **options)
+    """:func:`json.dumps` of :func:`json_clean` ``(value)`` with ``allow_nan=False``."""
+    return json.dumps(json_clean(value), allow_nan=False, **options)

@@ -3,13 +3,15 @@
 Every batch entry is its own scenario (its own starts, goals, swirl and maneuver, drawn from its
 seed), so ``B`` scenarios cost one vectorised run instead of ``B`` runs. Seeds are split into
 chunks; chunks run in this process, in spawned local processes (``workers > 1``) or as Ray tasks.
-Each finished (seed, mode) is one line of ``results.jsonl``; a rerun into the same folder skips
-the lines already there.
+Each finished (seed, mode) is one line of ``results.jsonl``, written durably through the sweeps'
+:class:`~aicbf_torch.sweeps.results.ResultStore` (one writer at a time, a line cut off by a kill
+repaired); a rerun into the same folder with the same family, ``T`` and settings skips the lines
+already there.
 """
 
 from __future__ import annotations
 
-import json
+import hashlib
 import math
 import multiprocessing
 import time
@@ -21,6 +23,7 @@ from typing import Any
 
 from ..exceptions import ConfigError
 from ..jsonsafe import dumps
+from ..sweeps.results import ResultStore, latest_rows, read_rows
 
 BACKENDS = ("local", "ray")
 ROW_KEYS = (
@@ -84,11 +87,19 @@ def run_chunk(chunk: Chunk) -> list[dict]:
     wall = time.perf_counter() - started
     notes = sorted({str(w.message).split(";")[0] for w in caught})
     rows = []
+    settings = dict(chunk.overrides)
     for seed, summary in zip(chunk.seeds, result.summaries, strict=True):
-        rows.append(dict(family=chunk.family, seed=seed, mode=chunk.mode, T=chunk.T, settings=dict(chunk.overrides),
+        rows.append(dict(run_id=run_id(chunk.family, chunk.T, settings, chunk.mode, seed), family=chunk.family,
+                         seed=seed, mode=chunk.mode, T=chunk.T, settings=settings,
                          metrics={k: summary[k] for k in ROW_KEYS},
                          batch_wall_time_s=wall, batch_size=len(chunk.seeds), warnings=notes))
     return rows
+
+
+def run_id(family: str, T: float, settings: dict, mode: str, seed: int) -> str:
+    """The row key of one (family, T, settings, mode, seed): ``MODE/SEED/`` and a hash of the rest."""
+    digest = hashlib.sha256(dumps([family, T, settings], sort_keys=True).encode()).hexdigest()[:12]
+    return f"{mode}/{seed}/{digest}"
 
 
 RESERVED = ("seed", "mode", "T", "record_every", "batch", "batch_jitter")
@@ -109,18 +120,9 @@ def _chunks(family: str, seeds: Sequence[int], modes: Sequence[str], T: float, o
 
 
 def read_results(path: Path) -> list[dict]:
-    """The rows of ``results.jsonl`` (unreadable lines are skipped)."""
-    if not path.exists():
-        return []
-    rows = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(row, dict) and isinstance(row.get("metrics"), dict) and "seed" in row and "mode" in row:
-            rows.append(row)
-    return rows
+    """The Monte Carlo rows of ``results.jsonl`` (:func:`~aicbf_torch.sweeps.results.read_rows`: broken lines
+    skipped with a warning), those with their metrics."""
+    return [r for r in read_rows(path) if isinstance(r.get("metrics"), dict) and "seed" in r and "mode" in r]
 
 
 def run_montecarlo(
@@ -177,40 +179,32 @@ def run_montecarlo(
     from ..scenarios import get_scenario
 
     get_scenario(family, seed=int(seeds[0]), mode=modes[0], T=T, **overrides)  # refuse bad settings up front
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "results.jsonl"
-    def same_run(r: dict) -> bool:
-        return r.get("family") == family and r.get("T") == T and r.get("settings", {}) == overrides
+    wanted = {run_id(family, T, overrides, m, s) for m in modes for s in seeds}
+    with ResultStore(out_dir) as store:
+        done = {r["run_id"] for r in store.open()}
+        todo_modes = {m: [s for s in seeds if run_id(family, T, overrides, m, s) not in done] for m in modes}
+        size = chunk_size or max(1, min(250, math.ceil(len(seeds) / workers)))
+        chunks = [c for m in modes for c in _chunks(family, todo_modes[m], [m], T, overrides, size, record_every)]
 
-    done = {(r["seed"], r["mode"]) for r in read_results(path) if same_run(r)}
-    todo_modes = {m: [s for s in seeds if (s, m) not in done] for m in modes}
-    size = chunk_size or max(1, min(250, math.ceil(len(seeds) / workers)))
-    chunks = [c for m in modes for c in _chunks(family, todo_modes[m], [m], T, overrides, size, record_every)]
-
-    def record(chunk: Chunk, rows: list[dict]) -> None:
-        with path.open("a", encoding="utf-8") as fh:
+        def record(chunk: Chunk, rows: list[dict]) -> None:
             for row in rows:
-                fh.write(dumps(row) + "\n")
-            fh.flush()
-        if on_chunk is not None:
-            on_chunk(chunk, rows)
+                store.append(row)
+            if on_chunk is not None:
+                on_chunk(chunk, rows)
 
-    if backend == "ray":
-        _run_ray(chunks, workers, record)
-    elif workers == 1 or len(chunks) <= 1:
-        for chunk in chunks:
-            record(chunk, run_chunk(chunk))
-    else:
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futures = {pool.submit(run_chunk, c): c for c in chunks}
-            for fut in as_completed(futures):
-                record(futures[fut], fut.result())
-    wanted = set(seeds)
-    latest = {(r["seed"], r["mode"]): r for r in read_results(path)
-              if same_run(r) and r["seed"] in wanted and r["mode"] in modes}  # one row per (seed, mode)
-    return list(latest.values())
+        if backend == "ray":
+            _run_ray(chunks, workers, record)
+        elif workers == 1 or len(chunks) <= 1:
+            for chunk in chunks:
+                record(chunk, run_chunk(chunk))
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+                futures = {pool.submit(run_chunk, c): c for c in chunks}
+                for fut in as_completed(futures):
+                    record(futures[fut], fut.result())
+    latest = latest_rows(read_results(store.path))  # one row per (seed, mode) of these settings
+    return [row for key, row in latest.items() if key in wanted]
 
 
 def _run_ray(chunks: list[Chunk], workers: int, record: Callable[[Chunk, list[dict]], None]) -> None:

@@ -33,8 +33,8 @@ import torch
 
 from ..exceptions import ConfigError
 from ..observers.bank import ObserverBank
+from ..scenarios.config import ROBUST_MODES
 
-ROBUST_MODES = ("raicbf", "rcbf")
 PREDICTORS = ("model", "hold")
 """``raicbf``'s acceleration predictors: the learned observer model at the measured state, and the hold of the
 last measured acceleration; per agent and step the one with the smaller learned bound is used."""
@@ -89,11 +89,11 @@ class RobustSource:
         self.Mp = torch.as_tensor(Mp, **opts)  # (k, p)
         self.Mv = None if Mv is None else torch.as_tensor(Mv, **opts)
         self.mode, self.bank, self.s, self.dt = mode, bank, settings, float(dt)
-        history = max(1, int(round(settings.window / dt)))
-        if mode == "raicbf" and settings.warmup > history:
+        self._history = max(1, int(round(settings.window / dt)))  # residuals the envelope remembers
+        if mode == "raicbf" and settings.warmup > self._history:
             raise ConfigError(
                 f"robust.warmup = {settings.warmup} residuals cannot fit the window of {settings.window} s "
-                f"({history} samples at dt = {dt}); raise robust.window or lower robust.warmup"
+                f"({self._history} samples at dt = {dt}); raise robust.window or lower robust.warmup"
             )
         self.pos, self.vel = list(position_indices), list(velocity_indices)
         self.reset()
@@ -102,16 +102,12 @@ class RobustSource:
         self._p: deque[torch.Tensor] = deque(maxlen=3)
         self._v_last: torch.Tensor | None = None
         self._prediction: dict[str, torch.Tensor] = {}
-        size = max(1, int(round(self.s.window / self.dt)))
-        self._residuals: dict[str, deque[torch.Tensor]] = {k: deque(maxlen=size) for k in PREDICTORS}
+        self._residuals: dict[str, deque[torch.Tensor]] = {k: deque(maxlen=self._history) for k in PREDICTORS}
 
     def _model_acceleration(self, z_m: torch.Tensor) -> torch.Tensor:
-        """``[A (z_m - zref) + N(z_m)]_vel`` ``(B, N, k)``: the learned model at the measured state."""
-        bank = self.bank
-        out = bank.approximator(z_m) + z_m @ bank.A.T
-        if bank.reference != "origin":
-            out = out + bank.model_offset
-        return out[..., self.vel]
+        """``[A (z_m - zref) + N(z_m)]_vel`` ``(B, N, k)``: the observer field at the measured state, where its
+        innovation ``H (C z_m - C z_m)`` vanishes."""
+        return self.bank.rates(z_m, z_m @ self.bank.C.T)[..., self.vel]
 
     def _measured_acceleration(self, v: torch.Tensor) -> torch.Tensor | None:
         """The acceleration the measurements show: the difference of the measured velocities (mean over
@@ -143,7 +139,6 @@ class RobustSource:
             predictions = {"model": self._model_acceleration(z_m)}
             if measured is not None:
                 predictions["hold"] = measured
-            if measured is not None:
                 for name, old in self._prediction.items():
                     self._residuals[name].append(torch.linalg.vector_norm(measured - old, dim=-1))
             # what each predictor says of the acceleration the next measurement will show: with measured

@@ -105,8 +105,7 @@ def observer_acceleration(
 
     def field(zh: torch.Tensor, yy: torch.Tensor, theta: dict[str, torch.Tensor]) -> torch.Tensor:
         net = torch.func.functional_call(approx, theta, (zh,))
-        out = net + zh @ bank.A_c.T + yy @ bank.H.T
-        return out + bank.model_offset if bank.reference != "origin" else out
+        return net + zh @ bank.A_c.T + yy @ bank.H.T + bank.model_offset  # the offset is zero at "origin"
 
     _, second = torch.func.jvp(field, (zhat, y, primal), (zhat_dot, y_dot, rates))
     return second

@@ -20,7 +20,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 import os
 import warnings
 from collections.abc import Iterable, Mapping, Sequence
@@ -28,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from ..exceptions import SweepError
+from ..jsonsafe import json_clean
 
 RESULTS_NAME = "results.jsonl"
 CSV_NAME = "results.csv"
@@ -38,17 +38,6 @@ VOLATILE_FIELDS = ("timing", "warnings", "traceback")
 def comparable_row(row: Mapping[str, Any]) -> dict[str, Any]:
     """``row`` without its wall-clock and worker-dependent fields (:data:`VOLATILE_FIELDS`)."""
     return {k: v for k, v in row.items() if k not in VOLATILE_FIELDS}
-
-
-def json_clean(value: Any) -> Any:
-    """``value`` with non-finite floats replaced by ``None`` (strict JSON), tuples as lists."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {str(k): json_clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_clean(v) for v in value]
-    return value
 
 
 def read_rows(path: str | Path, repair: bool = False) -> list[dict[str, Any]]:
