@@ -20,10 +20,11 @@ import torch
 from ..barriers.base import Barrier, as_barrier
 from ..barriers.class_k import LinearClassK, make_class_k
 from ..barriers.library import make_barrier
-from ..barriers.lie import BarrierRows, barrier_rows
+from ..barriers.lie import BarrierRows
 from ..barriers.margin import estimation_margin, estimation_margin_rate
 from ..barriers.robust import robust_position_rows
 from ..barriers.validation import check_all_finite, check_finite, check_shape, check_tensor
+from ..compiling import compiled
 from ..dynamics.base import ControlAffine
 from ..exceptions import ConfigError, MeasurementError, ShapeError
 from .clf import CLF, CLFS, CLFTerms
@@ -31,6 +32,7 @@ from .config import ControllerConfig
 from .fallback import FallbackPolicy
 from .nominal import NominalController
 from .qp import CbfClfQP, QPResult, QPStatus
+from .rows import RowsAndCLF
 
 if TYPE_CHECKING:
     from ..sim.robust import RobustSignals
@@ -134,6 +136,7 @@ class SafetyController:
         self.counters = ControllerCounters()
         self._warned: set[QPStatus] = set()
         self.last_rows: BarrierRows | None = None
+        self._rows_fn = RowsAndCLF(self.dynamics, self.barrier, self.class_k, self.clf)
         self._check_input_acts_on_barrier()
 
     def _check_input_acts_on_barrier(self, probes: int = 16) -> None:
@@ -264,25 +267,17 @@ class SafetyController:
         margin_dot: torch.Tensor | None,
         margin_ddot: torch.Tensor | None,
     ) -> tuple[BarrierRows, CLFTerms, torch.Tensor, torch.Tensor]:
-        f, g = self.dynamics.f(x), self.dynamics.g(x)  # (B, n), (B, n, m)
+        rows, clf_terms, f, g = RowsAndCLF.unpack(self._rows_fn(x, zhat, zhat_dot, zhat_ddot, margin, margin_dot,
+                                                                 margin_ddot))
         check_all_finite([("f(x)", f), ("g(x)", g)])
-        rows = barrier_rows(
-            self.barrier,
-            x,
-            f,
-            g,
-            zhat,
-            zhat_dot,
-            margin,
-            margin_dot,
-            self.class_k,
-            f_fn=self.dynamics.f,
-            zhat_ddot=zhat_ddot,
-            validate=False,
-            f_jacobian=getattr(self.dynamics, "f_jacobian", None),
-            margin_ddot=margin_ddot,
-        )
-        return rows, self.clf(x, f, g), f, g
+        return rows, clf_terms, f, g
+
+    def compile(self, enabled: bool = True) -> SafetyController:
+        """Evaluate the barrier rows and the CLF terms through the compiled :class:`RowsAndCLF` (one compile per
+        structure and process, :func:`aicbf_torch.compiling.compiled`); ``enabled=False`` returns to eager."""
+        module = RowsAndCLF(self.dynamics, self.barrier, self.class_k, self.clf)
+        self._rows_fn = compiled(module) if enabled else module
+        return self
 
     def step(
         self,

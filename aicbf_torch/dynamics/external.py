@@ -65,6 +65,7 @@ class ExternalUAVs(AutonomousDynamics):
             if name in ("kv", "drag") and bool((t < 0).any()):
                 raise ConfigError(f"{name} must be >= 0")
             self.register_buffer(name, t)
+        self._build_coefficients()
 
     @property
     def per_scenario(self) -> bool:
@@ -74,37 +75,35 @@ class ExternalUAVs(AutonomousDynamics):
 
     @property
     def time_varying(self) -> bool:
-        return self._coefficients()[0]
+        """Whether any agent has a maneuver ``a(t)`` (fixed at construction)."""
+        return self._time_varying
 
-    def _coefficients(self) -> tuple[bool, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(time_varying, M (..., N, 2, 2), kv (..., N, 1), drag (..., N, 1))``, kept until a buffer changes.
+    def _build_coefficients(self) -> None:
+        """Buffers ``M (..., N, 2, 2)``, ``kv_col``, ``drag_col (..., N, 1)`` built once from the gains.
 
         ``d @ M[i] = -kp_i d + swirl_i J d`` (``J d = [-d_y, d_x]``), so the linear part of the
-        acceleration is one batched product.
+        acceleration is one batched product. The gains are fixed at construction: build a new
+        :class:`ExternalUAVs` to change them.
         """
-        buffers = self._buffers
-        bufs = tuple(buffers[name] for name in ("kp", "kv", "drag", "swirl", "maneuver_amp"))
-        key = tuple((id(t), t._version) for t in bufs)
-        cache = self.__dict__.get("_coef_cache")
-        if cache is None or cache[0] != key:
-            kp, kv, drag, swirl, amp = bufs
-            shape = torch.broadcast_shapes(kp.shape, swirl.shape)
-            kp_, swirl_ = kp.expand(shape), swirl.expand(shape)
-            M = torch.stack([torch.stack([-kp_, swirl_], -1), torch.stack([-swirl_, -kp_], -1)], -2)  # (..., N, 2, 2)
-            cache = (key, bufs, bool((amp != 0).any()), M, kv[..., None], drag[..., None])
-            self.__dict__["_coef_cache"] = cache
-        return cache[2], cache[3], cache[4], cache[5]
+        kp, swirl = self.kp, self.swirl
+        shape = torch.broadcast_shapes(kp.shape, swirl.shape)
+        kp_, swirl_ = kp.expand(shape), swirl.expand(shape)
+        M = torch.stack([torch.stack([-kp_, swirl_], -1), torch.stack([-swirl_, -kp_], -1)], -2)
+        self.register_buffer("M", M, persistent=False)
+        self.register_buffer("kv_col", self.kv[..., None], persistent=False)
+        self.register_buffer("drag_col", self.drag[..., None], persistent=False)
+        self._time_varying = bool((self.maneuver_amp != 0).any())
 
     def forward(self, z: torch.Tensor, t: float | torch.Tensor = 0.0) -> torch.Tensor:
         if z.shape[-1] != 4 or z.shape[-2] != self.n_agents:
             raise ShapeError(f"z has shape {tuple(z.shape)}, expected (B, N, 4) with N = {self.n_agents}")
-        time_varying, M, kv, drag = self._coefficients()
+        M, kv, drag = self.M, self.kv_col, self.drag_col
         p, v = z[..., :2], z[..., 2:]
         d = p - self.goals  # (B, N, 2)
         speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)  # (B, N, 1)
         # -kp d + swirl J d - (kv + drag |v|) v
         acc = torch.addcmul(torch.matmul(d.unsqueeze(-2), M).squeeze(-2), v, torch.addcmul(kv, drag, speed), value=-1.0)
-        if time_varying:
+        if self._time_varying:
             angle = self.maneuver_freq * torch.as_tensor(t, dtype=z.dtype) + self.maneuver_phase  # (N,) or (B, N)
             acc = acc + self.maneuver_amp[..., None] * torch.stack([angle.sin(), angle.cos()], dim=-1)
         return torch.cat([v, acc], dim=-1)  # (B, N, 4)

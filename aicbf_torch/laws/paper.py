@@ -18,28 +18,10 @@ class PaperLaw(ObserverLaw):
     def evaluate(self, y: torch.Tensor, y_dot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         bank = self.bank
         zhat = bank.zhat
-        CT, MT, neg_C = self._matrices()
+        C = bank.C
+        CT = C.T
+        MT = (C @ bank.A_c @ bank.C_pinv).T  # (p, p)
         rates = bank.rates(zhat, y)  # (B, N, n)
         self._rates = rates
-        # e = (y' - C zhat') - M (y - C zhat); M (y - C zhat) is kept while y and zhat are unchanged
-        key = (id(y), y._version, id(zhat), zhat._version, id(MT))
-        last = self.__dict__.get("_innovation_cache")
-        if last is not None and last[0] == key and last[1] is y and last[2] is zhat:
-            innovation = last[3]
-        else:
-            innovation = (y - zhat @ CT) @ MT  # (B, N, p)
-            self.__dict__["_innovation_cache"] = (key, y, zhat, innovation)
-        e = (y_dot - rates @ CT) - innovation  # (B, N, p)
-        return 0.5 * (e * e).sum(-1), e @ neg_C  # (B, N), (B, N, n)
-
-    def _matrices(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``C^T``, ``M^T = (C A_c C^+)^T`` and ``-C``, recomputed when the bank's buffers change."""
-        bank = self.bank
-        bufs = (bank.C, bank.A_c, bank.C_pinv)
-        key = tuple((id(t), t._version) for t in bufs)
-        cache = getattr(self, "_matrix_cache", None)
-        if cache is None or cache[0] != key:
-            C, A_c, C_pinv = bufs
-            cache = (key, bufs, C.T, (C @ A_c @ C_pinv).T, -C)
-            self._matrix_cache = cache
-        return cache[2], cache[3], cache[4]
+        e = (y_dot - rates @ CT) - (y - zhat @ CT) @ MT  # (B, N, p)
+        return 0.5 * (e * e).sum(-1), e @ -C  # (B, N), (B, N, n)

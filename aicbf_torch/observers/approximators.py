@@ -108,39 +108,15 @@ class LinearInW(Approximator):
         self.W = nn.Parameter(torch.zeros(batch, n_agents, w, n, dtype=torch.float64))
 
     def _folded(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(V / scale)^T (n, l)`` and ``b - V (offset / scale) (l,)``: the normalisation folded in.
-
-        Recomputed whenever one of the four buffers is replaced or changed in place.
-        """
-        buffers = self._buffers
-        bufs = (buffers["V"], buffers["b"], buffers["input_offset"], buffers["input_scale"])
-        key = tuple((id(t), t._version) for t in bufs)
-        cache = self.__dict__.get("_folded_cache")
-        if cache is None or cache[0] != key:
-            V, b, off, scale = bufs
-            VT = (V / scale).T.contiguous()  # (n, l)
-            bias = b - (off / scale) @ V.T  # (l,)
-            cache = (key, bufs, VT, bias)
-            self.__dict__["_folded_cache"] = cache
-        return cache[2], cache[3]
+        """``(V / scale)^T (n, l)`` and ``b - V (offset / scale) (l,)``: the normalisation folded in."""
+        V, b, off, scale = self.V, self.b, self.input_offset, self.input_scale
+        return (V / scale).T.contiguous(), b - (off / scale) @ V.T
 
     def features(self, zhat: torch.Tensor) -> torch.Tensor:
-        """``phi(zhat)``: ``(B, N, n) -> (B, N, l)``.
-
-        The last result is kept while ``zhat`` (same tensor, unchanged) and the buffers are, so the
-        law's vector-Jacobian product reuses the features its objective computed.
-        """
+        """``phi(zhat)``: ``(B, N, n) -> (B, N, l)``."""
         VT, bias = self._folded()
         n = zhat.shape[-1]
-        if zhat.requires_grad and torch.is_grad_enabled():
-            return self.act(torch.addmm(bias, zhat.reshape(-1, n), VT)).reshape(*zhat.shape[:-1], -1)
-        key = (id(zhat), zhat._version, id(VT))
-        last = self.__dict__.get("_phi_cache")
-        if last is not None and last[0] == key and last[1] is zhat:
-            return last[2]
-        phi = self.act(torch.addmm(bias, zhat.reshape(-1, n), VT)).reshape(*zhat.shape[:-1], -1)
-        self.__dict__["_phi_cache"] = (key, zhat, phi)
-        return phi
+        return self.act(torch.addmm(bias, zhat.reshape(-1, n), VT)).reshape(*zhat.shape[:-1], -1)
 
     def forward(self, zhat: torch.Tensor) -> torch.Tensor:
         return torch.matmul(self.features(zhat).unsqueeze(-2), self.W).squeeze(-2)  # (B, N, n)
@@ -150,7 +126,7 @@ class LinearInW(Approximator):
         return self.W.detach().reshape(self.batch, self.n_agents, -1).square().sum(-1).sqrt()
 
     def vjp(self, zhat: torch.Tensor, v: torch.Tensor) -> list[torch.Tensor]:
-        phi = self.features(zhat.detach() if zhat.requires_grad else zhat)  # (B, N, l); the same tensor hits the cache
+        phi = self.features(zhat.detach())  # (B, N, l)
         return [phi[..., :, None] * v[..., None, :]]  # (B, N, l, n)
 
     def architecture(self) -> dict:

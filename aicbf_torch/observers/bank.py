@@ -111,9 +111,27 @@ class ObserverBank(nn.Module):
     # -- model -------------------------------------------------------------------------------
     def rates(self, zhat: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Observer vector field ``zhat'`` ``(B, N, n)`` for estimates ``zhat`` and outputs ``y (B, N, p)``."""
+        return self.field(zhat, y)
+
+    def forward(self, zhat: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The observer vector field :meth:`field` (so ``torch.func.functional_call(bank, tensors, (zhat, y))``
+        evaluates it with other tensors)."""
+        return self.field(zhat, y)
+
+    def field(self, zhat: torch.Tensor, y: torch.Tensor, params: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """``zhat' = A_c zhat + N_theta(zhat) + H y - A zref`` ``(B, N, n)``, a pure function of its inputs.
+
+        ``params`` maps the approximator's parameter names to tensors that stand in for its own
+        (``torch.func.functional_call``): the closed loop's compiled step and the second-derivative
+        JVP pass the weights this way, so any network takes the same path.
+        """
         n, p = self.state_dim, self.output_dim
+        if params is None:
+            net = self.approximator(zhat)
+        else:
+            net = torch.func.functional_call(self.approximator, params, (zhat,))
         # A (zhat - zref) + H (y - C zhat) = A_c zhat + H y - A zref, as two fused multiply-adds on (B N, .) rows
-        out = self.approximator(zhat).reshape(-1, n)  # (B N, n)
+        out = net.reshape(-1, n)  # (B N, n)
         if self.reference != "origin":
             out = out + self.model_offset.reshape(-1, n)
         out = torch.addmm(out, zhat.reshape(-1, n), self.A_c.T)

@@ -15,7 +15,6 @@ barrier evaluated on the true states with no margin (``h_true``).
 
 from __future__ import annotations
 
-import inspect
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -28,23 +27,23 @@ from ..barriers.base import Barrier, as_barrier
 from ..barriers.class_k import make_class_k
 from ..barriers.library import make_barrier
 from ..barriers.margin import estimation_margin
+from ..compiling import compiled
 from ..control.controller import SafetyController
 from ..control.nominal import PDNominal
 from ..control.qp import QPStatus
 from ..dynamics.external import ExternalUAVs
-from ..dynamics.local import LOCAL_MODELS, PlanarUAV
+from ..dynamics.local import LOCAL_MODELS
 from ..exceptions import ConfigError, ShapeError
 from ..laws.base import ObserverLaw
 from ..laws.derivatives import OutputDerivative
-from ..observers.approximators import LinearInW
 from ..observers.bank import ObserverBank
 from ..scenarios.config import ROBUST_MODES, ScenarioConfig
-from .integrators import INTEGRATORS
 from .metrics import RunningMetrics
 from .observer_run import observer_step
 from .record import SimulationRecord
 from .robust import RobustSource
 from .signals import SignalSource
+from .step import Plant
 
 
 @dataclass
@@ -216,180 +215,25 @@ def batch_scenarios(scenarios: Sequence[ScenarioConfig]) -> ScenarioConfig:
     return first.replace(batch=len(scenarios), batch_jitter=0.0)
 
 
-def _joint_field(
-    local: nn.Module,
-    external: ExternalUAVs,
-    bank: ObserverBank,
-    u: torch.Tensor,
-    t: float,
-    state: tuple[torch.Tensor, ...],
-) -> tuple[torch.Tensor, ...]:
-    """``(x', z', zhat')`` with ``u`` held; the observers see the continuous output ``C z(t)``."""
-    x, z, zhat = state
-    return local(x, u), external(z, t), bank.rates(zhat, z @ bank.C.T)
-
-
-class _FlatState:
-    """``(x (B, n), z (B, N, n), zhat (B, N, n))`` packed as one ``(B, n + 2 N n)`` tensor.
-
-    The integrator then combines stages with one operation per stage instead of one per part.
-    """
-
-    def __init__(self, x: torch.Tensor, z: torch.Tensor) -> None:
-        self.B, self.n = x.shape
-        self.N, self.nz = z.shape[1], z.shape[2]
-        self.a = self.n
-        self.b = self.n + self.N * self.nz
-
-    def pack(self, x: torch.Tensor, z: torch.Tensor, zhat: torch.Tensor) -> torch.Tensor:
-        B = self.B
-        return torch.cat([x.reshape(B, -1), z.reshape(B, -1), zhat.reshape(B, -1)], dim=1)
-
-    def unpack(self, flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        shape = (self.B, self.N, self.nz)
-        return flat[:, : self.a], flat[:, self.a : self.b].reshape(shape), flat[:, self.b :].reshape(shape)
-
-
-class _FusedField:
-    """The joint field on the flat state for a planar-UAV local agent, :class:`ExternalUAVs` and a
-    linear-in-W observer bank: one ``addmm`` for every linear term plus the drag and network terms.
-
-    ``flat' = flat L^T + c(u) + [0, -drag_i |v_i| v_i + a_i(t), W_i^T phi(zhat_i)]`` with ``L``
-    ``(D, D)`` holding ``[v, -drag v]`` of the local agent, ``[v_i, -kp_i d_i + swirl_i J d_i -
-    kv_i v_i]`` of each external agent (goal part in ``c``) and ``A_c zhat_i + H C z_i`` of each
-    observer; ``c`` holds ``u`` and ``-goal_i M_i``. Equal to :func:`_joint_field` up to round-off.
-    """
-
-    def __init__(self, local: PlanarUAV, external: ExternalUAVs, bank: ObserverBank, flat: _FlatState) -> None:
-        B, N, n, a, b = flat.B, flat.N, flat.nz, flat.a, flat.b
-        approx: LinearInW = bank.approximator
-        opts = dict(dtype=bank.A_c.dtype, device=bank.A_c.device)
-        time_varying, M, kv, drag = external._coefficients()  # (N, 2, 2), (N, 1), (N, 1)
-        D = b + N * n
-        L = torch.zeros(D, D, **opts)
-        eye2 = torch.eye(2, **opts)
-        L[0:2, 2:4] = eye2
-        L[2:4, 2:4] = -local.drag * eye2
-        HC = bank.H @ bank.C  # (n, n)
-        for i in range(N):
-            zi, hi = a + i * n, b + i * n
-            L[zi : zi + 2, zi + 2 : zi + 4] = eye2
-            L[zi + 2 : zi + 4, zi : zi + 2] = M[i].T
-            L[zi + 2 : zi + 4, zi + 2 : zi + 4] = -kv[i] * eye2
-            L[hi : hi + n, hi : hi + n] = bank.A_c
-            L[hi : hi + n, zi : zi + n] = HC
-        self.LT = L.T.contiguous()  # (D, D)
-        c = torch.zeros(B, D, **opts)
-        goal_acc = -torch.matmul(external.goals.unsqueeze(-2), M).squeeze(-2)  # (N, 2) or (B, N, 2)
-        c[:, a:b].view(B, N, n)[..., 2:] = goal_acc.expand(B, N, 2)
-        if bank.reference != "origin":
-            c[:, b:] = bank.model_offset.reshape(B, N * n)
-        self.c = c  # (B, D)
-        self.B, self.N, self.n, self.a, self.b = B, N, n, a, b
-        self.drag = drag if bool((drag != 0).any()) else None  # (N, 1)
-        self.time_varying = time_varying
-        self.freq, self.phase = external.maneuver_freq, external.maneuver_phase  # (N,)
-        self.amp = external.maneuver_amp[:, None]  # (N, 1)
-        self.VT, self.bias = approx._folded()  # (n, l), (l,)
-        self.act = approx.act
-        self.W = approx.W.detach().view(B * N, approx.width, n)  # (B N, l, n), shares the weights' storage
-        self.cu = c
-        self.local_drag = local.drag
-
-    @staticmethod
-    def applies(local: nn.Module, external: nn.Module, bank: ObserverBank, flat: _FlatState) -> bool:
-        """Whether every part is the shipped class (no overridden field) with 4-dim states, and ``L`` is small.
-
-        ``L`` is dense, ``(D, D)`` with ``D = 4 + 8 N``: its product costs ``B D^2``, which beats the
-        separate per-agent ops up to ``N = 16`` at any batch and at ``B = 1`` for any ``N`` measured
-        (64); at ``N = 64, B = 64`` it was 10% slower.
-        """
-        approx = bank.approximator
-        return (
-            (flat.N * flat.nz <= 64 or flat.B == 1)
-            and isinstance(local, PlanarUAV)
-            and type(local).forward is PlanarUAV.forward
-            and local.state_dim == 4
-            and local.input_dim == 2
-            and type(external) is ExternalUAVs
-            and not external.per_scenario
-            and type(bank).rates is ObserverBank.rates
-            and isinstance(approx, LinearInW)
-            and type(approx).forward is LinearInW.forward
-            and type(approx).features is LinearInW.features
-            and approx.W.is_contiguous()
-            and bank.state_dim == 4
-        )
-
-    def first_stage(
-        self, x: torch.Tensor, u: torch.Tensor, z_dot: torch.Tensor, zhat_dot: torch.Tensor
-    ) -> torch.Tensor:
-        """The packed ``(x', z', zhat')`` ``(B, D)`` from this step's ``z'`` and ``zhat'``.
-
-        ``x'`` by ``PlanarUAV.forward``'s formula ``[v, u - drag v]``.
-        """
-        v = x[:, 2:4]
-        B = self.B
-        x_dot = [v, torch.add(u, v, alpha=-self.local_drag)]
-        return torch.cat([*x_dot, z_dot.reshape(B, -1), zhat_dot.reshape(B, -1)], dim=1)
-
-    def hold(self, u: torch.Tensor) -> None:
-        """Hold ``u (B, 2)`` for the coming field evaluations."""
-        cu = self.c.clone()
-        cu[:, 2:4] += u
-        self.cu = cu
-
-    def __call__(self, t: float, state: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
-        s = state[0]  # (B, D)
-        B, N, n, a, b = self.B, self.N, self.n, self.a, self.b
-        D = b + N * n
-        out = torch.addmm(self.cu, s, self.LT)  # (B, D), contiguous
-        # the external agents' velocities / accelerations and the estimates as strided views
-        acc = out.as_strided((B, N, 2), (D, n, 1), a + 2)  # (B, N, 2)
-        plain = s.is_contiguous() and s.storage_offset() == 0
-        if self.drag is not None:
-            v = s.as_strided((B, N, 2), (D, n, 1), a + 2) if plain else s[:, a:b].view(B, N, n)[..., 2:]
-            acc.addcmul_(v, torch.linalg.vector_norm(v, dim=-1, keepdim=True).mul_(self.drag), value=-1.0)
-        if self.time_varying:
-            angle = torch.add(self.phase, self.freq, alpha=t)  # (N,)
-            acc.addcmul_(self.amp, torch.stack([angle.sin(), angle.cos()], dim=-1))
-        zh = s.as_strided((N, n), (n, 1), b) if plain and B == 1 else s[:, b:].reshape(B * N, n)  # (B N, n)
-        phi = self.act(torch.addmm(self.bias, zh, self.VT))  # (B N, l)
-        net = torch.bmm(phi.unsqueeze(1), self.W)  # (B N, 1, n)
-        if B == 1:
-            out.as_strided((N, 1, n), (n, n, 1), b).add_(net)
-        else:
-            out[:, b:].add_(net.view(B, N * n))
-        return (out,)
-
-
 def barrier_values(barrier: Barrier, x: torch.Tensor, z: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:
     """``h`` of every pair: ``x (B, n)``, ``z (B, N, n)``, ``margin (B, N)`` -> ``(B, N)``."""
     return barrier.values(x, z, margin)
-
-
-def _accepts_k1(step_fn: Callable) -> bool:
-    try:
-        return "k1" in inspect.signature(step_fn).parameters
-    except (TypeError, ValueError):
-        return False
 
 
 @torch.no_grad()
 def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
     """Run ``sim`` for ``config.T`` seconds; see the module docstring for one step."""
     cfg = sim.config
-    step_fn = INTEGRATORS.get(cfg.integrator)
-    reuse_k1 = _accepts_k1(step_fn)
     bank, controller, local, external = sim.bank, sim.controller, sim.local, sim.external
+    plant = Plant(local, external, bank, cfg.integrator, cfg.dt)
+    integrate = compiled(plant) if cfg.compile else plant
+    controller.compile(cfg.compile)
     C = bank.C
     CT = C.T
     pos = list(local.position_indices)
     contiguous = pos == list(range(pos[0], pos[0] + len(pos)))
     pos_sel = slice(pos[0], pos[0] + len(pos)) if contiguous else pos
     x, z = sim.x0.clone(), sim.z0.clone()
-    flat = _FlatState(x, z)
-    fused = _FusedField(local, external, bank, flat) if _FusedField.applies(local, external, bank, flat) else None
     gamma = controller.config.gamma
     steps = cfg.steps
     controller.reset()
@@ -409,6 +253,7 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
         dt=cfg.dt,
         use_margin=use_margin,
         margin_rate=controller.config.margin_rate,
+        compile=cfg.compile,
     )
     metrics = RunningMetrics(cfg.batch, cfg.n_agents, like=x, safety_radius=cfg.safety_radius)
     no_margin = x.new_zeros(cfg.batch, cfg.n_agents)  # (B, N), read only
@@ -510,23 +355,8 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
         if k == steps:
             break
 
-        if fused is not None:
-            fused.hold(u)
-            field = fused
-        else:
-
-            def field(tt: float, state: tuple[torch.Tensor, ...], u: torch.Tensor = u) -> tuple[torch.Tensor, ...]:
-                xs, zs, zhs = flat.unpack(state[0])
-                return (flat.pack(*_joint_field(local, external, bank, u, tt, (xs, zs, zhs))),)
-
-        packed = flat.pack(x, z, bank.zhat)
-        if reuse_k1:  # the first stage is this step's own x', z', zhat'
-            k1 = (fused.first_stage(x, u, z_dot, zhat_dot) if fused is not None else
-                  flat.pack(local(x, u), z_dot, zhat_dot),)
-            (packed,) = step_fn(field, t, (packed,), cfg.dt, k1=k1)
-        else:
-            (packed,) = step_fn(field, t, (packed,), cfg.dt)
-        x, z, zhat_next = flat.unpack(packed)
+        tt = torch.tensor(t, dtype=x.dtype, device=x.device)
+        x, z, zhat_next = integrate(x, z, bank.zhat, u, tt, z_dot, zhat_dot)
         bank.zhat.copy_(zhat_next)
         t = (k + 1) * cfg.dt
     wall = time.perf_counter() - started

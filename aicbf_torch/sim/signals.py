@@ -29,11 +29,14 @@ A barrier ``h(x, zhat, margin)`` of relative degree 2 is enforced through
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+from torch import nn
 
 from ..barriers.margin import estimation_margin
+from ..compiling import compiled
 from ..observers.bank import ObserverBank
 
 
@@ -98,24 +101,51 @@ def observer_acceleration(
     ``param_rates`` maps the approximator's parameter names to their rates ``theta'`` (the learning
     law's, ``-alpha dJ/dtheta``); without it the weights are taken as constant.
     """
-    approx = bank.approximator
-    params = dict(approx.named_parameters())
+    params = dict(bank.approximator.named_parameters())
     rates = {name: (param_rates or {}).get(name, torch.zeros_like(p)) for name, p in params.items()}
     primal = {name: p.detach() for name, p in params.items()}
-
-    def field(zh: torch.Tensor, yy: torch.Tensor, theta: dict[str, torch.Tensor]) -> torch.Tensor:
-        net = torch.func.functional_call(approx, theta, (zh,))
-        return net + zh @ bank.A_c.T + yy @ bank.H.T + bank.model_offset  # the offset is zero at "origin"
-
-    _, second = torch.func.jvp(field, (zhat, y, primal), (zhat_dot, y_dot, rates))
+    _, second = torch.func.jvp(bank.field, (zhat, y, primal), (zhat_dot, y_dot, rates))
     return second
 
 
-def true_acceleration(external: torch.nn.Module, z: torch.Tensor, z_dot: torch.Tensor, t: float) -> torch.Tensor:
+class ObserverAcceleration(nn.Module):
+    """:func:`observer_acceleration` as a module's forward (for :func:`aicbf_torch.compiling.compiled`).
+
+    ``forward(zhat, y, zhat_dot, y_dot, param_rates) -> zhat'' (B, N, n)``.
+    """
+
+    def __init__(self, bank: ObserverBank) -> None:
+        super().__init__()
+        self.bank = bank
+
+    def forward(
+        self,
+        zhat: torch.Tensor,
+        y: torch.Tensor,
+        zhat_dot: torch.Tensor,
+        y_dot: torch.Tensor,
+        param_rates: dict[str, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        return observer_acceleration(self.bank, zhat, y, zhat_dot, y_dot, param_rates)
+
+
+def true_acceleration(external: torch.nn.Module, z: torch.Tensor, z_dot: torch.Tensor,
+                      t: float | torch.Tensor) -> torch.Tensor:
     """``z'' (B, N, n)`` of the true external dynamics ``F(z, t)``: ``dF/dz z' + dF/dt`` by one JVP."""
-    tt = torch.tensor(float(t), dtype=z.dtype, device=z.device)
+    tt = torch.as_tensor(t, dtype=z.dtype, device=z.device)
     _, second = torch.func.jvp(lambda zz, ts: external(zz, ts), (z, tt), (z_dot, torch.ones_like(tt)))
     return second
+
+
+class TrueAcceleration(nn.Module):
+    """:func:`true_acceleration` as a module's forward: ``forward(z, z_dot, t ()) -> z'' (B, N, n)``."""
+
+    def __init__(self, external: nn.Module) -> None:
+        super().__init__()
+        self.external = external
+
+    def forward(self, z: torch.Tensor, z_dot: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return true_acceleration(self.external, z, z_dot, t)
 
 
 class SignalSource:
@@ -130,6 +160,8 @@ class SignalSource:
         dt: the control step.
         use_margin: ``False`` gives a zero margin (``cbf`` mode, or a barrier without margin).
         margin_rate: ``False`` drops the margin's rates (``ControllerConfig.margin_rate``).
+        compile: evaluate ``zhat''`` (or the oracle's ``z''``) through the compiled JVP
+            (:func:`aicbf_torch.compiling.compiled`).
     """
 
     def __init__(
@@ -143,6 +175,7 @@ class SignalSource:
         dt: float,
         use_margin: bool,
         margin_rate: bool,
+        compile: bool = False,
     ) -> None:
         self.oracle = mode == "oracle"
         self.bank, self.external = bank, external
@@ -151,6 +184,9 @@ class SignalSource:
         self.use_margin = use_margin and not self.oracle
         self.margin_rate = margin_rate
         self.rates = SampledRates(dt)
+        acceleration, truth = ObserverAcceleration(bank), TrueAcceleration(external)
+        self.acceleration: Callable[..., torch.Tensor] = compiled(acceleration) if compile else acceleration
+        self.true_acceleration: Callable[..., torch.Tensor] = compiled(truth) if compile else truth
 
     def reset(self) -> None:
         self.rates.reset()
@@ -174,14 +210,15 @@ class SignalSource:
         the learning law's parameter rates (see :func:`observer_acceleration`)."""
         zeros = ytilde.new_zeros(ytilde.shape[:-1])  # (B, N)
         if self.oracle:
-            zdd = true_acceleration(self.external, z, z_dot, t) if self.second_order else None
+            tt = torch.as_tensor(t, dtype=z.dtype, device=z.device)
+            zdd = self.true_acceleration(z, z_dot, tt) if self.second_order else None
             rate = zeros if self.margin_rate else None
             return BarrierSignals(z, z_dot, zdd, zeros, rate, rate)
         zdd = None
         if self.second_order:
             if y_dot is None:
                 y_dot = zhat_dot @ self.bank.C.T
-            zdd = observer_acceleration(self.bank, zhat, y, zhat_dot, y_dot, param_rates)
+            zdd = self.acceleration(zhat, y, zhat_dot, y_dot, param_rates)
         if not self.use_margin:
             rate = zeros if self.margin_rate else None
             return BarrierSignals(zhat, zhat_dot, zdd, zeros, rate, rate)
