@@ -15,7 +15,7 @@ from aicbf_torch.barriers.lie import barrier_rows
 from aicbf_torch.dynamics.local import PlanarUAV
 from aicbf_torch.sim.closed_loop import build_simulation
 from aicbf_torch.sim.metrics import OWN_BARRIER_TOL
-from aicbf_torch.sim.signals import SampledRates, observer_acceleration, true_acceleration
+from aicbf_torch.sim.signals import observer_acceleration, sampled_rates, true_acceleration
 
 F64 = torch.float64
 
@@ -126,9 +126,11 @@ def test_true_acceleration_includes_the_time_varying_maneuver():
 
 
 def test_sampled_rates_are_backward_differences():
-    rates = SampledRates(0.1)
     values = [torch.tensor([1.0, 2.0]), torch.tensor([1.5, 1.0]), torch.tensor([2.5, 1.0])]
-    outs = [rates.update(v) for v in values]
+    history, outs = (None, None), []
+    for v in values:
+        rate, second, history = sampled_rates(v, history, 0.1)
+        outs.append((rate, second))
     assert torch.equal(outs[0][0], torch.zeros(2)) and torch.equal(outs[1][1], torch.zeros(2))
     torch.testing.assert_close(outs[1][0], torch.tensor([5.0, -10.0]))
     torch.testing.assert_close(outs[2][0], torch.tensor([10.0, 0.0]))

@@ -136,7 +136,7 @@ class SafetyController:
         self.counters = ControllerCounters()
         self._warned: set[QPStatus] = set()
         self.last_rows: BarrierRows | None = None
-        self._rows_fn = RowsAndCLF(self.dynamics, self.barrier, self.class_k, self.clf)
+        self._rows_fn = self.rows_module()
         self._check_input_acts_on_barrier()
 
     def _check_input_acts_on_barrier(self, probes: int = 16) -> None:
@@ -272,12 +272,23 @@ class SafetyController:
         check_all_finite([("f(x)", f), ("g(x)", g)])
         return rows, clf_terms, f, g
 
+    def rows_module(self) -> RowsAndCLF:
+        """The controller's rows and CLF terms as a module (:class:`RowsAndCLF`), for a step that runs them
+        itself (the simulator's control half) and then calls :meth:`solve`."""
+        return RowsAndCLF(self.dynamics, self.barrier, self.class_k, self.clf)
+
     def compile(self, enabled: bool = True) -> SafetyController:
-        """Evaluate the barrier rows and the CLF terms through the compiled :class:`RowsAndCLF` (one compile per
-        structure and process, :func:`aicbf_torch.compiling.compiled`); ``enabled=False`` returns to eager."""
-        module = RowsAndCLF(self.dynamics, self.barrier, self.class_k, self.clf)
+        """Evaluate the barrier rows and the CLF terms of :meth:`step` and :meth:`rows` through the compiled
+        :class:`RowsAndCLF` (one compile per structure and process, :func:`aicbf_torch.compiling.compiled`);
+        ``enabled=False`` returns to eager."""
+        module = self.rows_module()
         self._rows_fn = compiled(module) if enabled else module
         return self
+
+    def solve(self, x: torch.Tensor, rows: BarrierRows, clf_terms: CLFTerms, u_nom: torch.Tensor) -> QPResult:
+        """The QP of prepared rows, CLF terms and nominal inputs ``u_nom (B, m)`` (the simulator's call after
+        its control half): the policy of :meth:`step` (non-finite rows, relaxation, fallback, counters)."""
+        return self._solve(x.detach(), rows, clf_terms, u_nom, checked=True)
 
     def step(
         self,
@@ -347,10 +358,11 @@ class SafetyController:
         )
         return self._solve(x, rows, self.clf(x, f, g), u_nom)
 
-    def _solve(self, x: torch.Tensor, rows: BarrierRows, clf_terms: CLFTerms, u_nom: torch.Tensor | None) -> QPResult:
+    def _solve(self, x: torch.Tensor, rows: BarrierRows, clf_terms: CLFTerms, u_nom: torch.Tensor | None,
+               checked: bool = False) -> QPResult:
         if u_nom is None:
             u_nom = self.nominal(x)
-        else:
+        elif not checked:
             check_shape("u_nom", check_tensor("u_nom", u_nom), (x.shape[0], self.dynamics.input_dim), "(B, m)")
             check_finite("u_nom", u_nom)
         u_nom = u_nom.detach().to(x.dtype)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -81,6 +83,7 @@ class ObserverLaw(torch.optim.Optimizer):
             raise ConfigError(f"delta_th (objective threshold) must be >= 0, got {delta_th}")
         if int(max_iters) != max_iters or max_iters < 1:
             raise ConfigError(f"max_iters must be a positive integer, got {max_iters!r}")
+        self.trainable_names = [n for n, p in bank.approximator.named_parameters() if p.requires_grad]
         params = [p for p in bank.approximator.parameters() if p.requires_grad]
         if not params:
             raise ConfigError("the observer's approximator has no trainable parameters")
@@ -106,8 +109,9 @@ class ObserverLaw(torch.optim.Optimizer):
         """
         raise NotImplementedError
 
-    def extra_update(self, y: torch.Tensor, mask: torch.Tensor) -> None:
-        """Hook for terms beyond the gradient (e.g. e-modification); ``mask`` is ``(B, N)`` bool."""
+    def extra_update(self, y: torch.Tensor, mask: torch.Tensor, params: list[torch.Tensor]) -> None:
+        """Hook for terms beyond the gradient (e.g. e-modification): update ``params`` (the trainable
+        parameters, in place) for the agents of the ``(B, N)`` bool ``mask``."""
 
     # -- step --------------------------------------------------------------------------------
     @torch.no_grad()
@@ -121,78 +125,105 @@ class ObserverLaw(torch.optim.Optimizer):
     ) -> LawStepResult:
         """One step (see the class docstring); ``check=False`` skips the check of ``y`` (already done)."""
         group = self.param_groups[0]
-        rate = group["alpha"] * group["dt"]
         if closure is not None:
-            return self._step_closure(closure, rate, group)
+            return self._step_closure(closure, group["alpha"] * group["dt"], group)
         if y is None:
             raise ConfigError("step() needs the measurement y (B, N, p), or a closure")
         if check:
             self.bank.check_measurement(y)
-        self._rates = None
         if y_dot is None:
-            if self.needs_output_derivative:
-                J, _ = self.evaluate(y, torch.zeros_like(y))  # for the observer's rates; J itself is undefined
-                J = torch.full_like(J, float("nan"))
-                return LawStepResult(J, J, torch.zeros_like(J, dtype=torch.long), skipped=True, rates=self._rates)
-            y_dot = torch.zeros_like(y)
+            return self.first_sample(y)
         self.bank.check_finite("output derivative y_dot", y_dot)
+        J0, J, iterations, rates = self.update(y, y_dot)
+        return LawStepResult(J0, J, iterations, rates=rates)
+
+    def first_sample(self, y: torch.Tensor) -> LawStepResult:
+        """The step at a sample without an output derivative: no update where the objective needs ``y'``
+        (``J`` NaN, ``skipped``), else the update with ``y' = 0``."""
+        if not self.needs_output_derivative:
+            J0, J, iterations, rates = self.update(y, torch.zeros_like(y))
+            return LawStepResult(J0, J, iterations, rates=rates)
+        self._rates = None
+        J, _ = self.evaluate(y, torch.zeros_like(y))  # for the observer's rates; J itself is undefined
+        J = torch.full_like(J, float("nan"))
+        return LawStepResult(J, J, torch.zeros_like(J, dtype=torch.long), skipped=True, rates=self._rates)
+
+    def trainable(self) -> list[tuple[str, torch.Tensor]]:
+        """``(name, tensor)`` of every parameter the law updates, read from the bank's approximator (so a
+        ``torch.func.functional_call`` over the bank swaps them)."""
+        approx = self.bank.approximator
+        return [(n, functools.reduce(getattr, n.split("."), approx)) for n in self.trainable_names]
+
+    def update(
+        self, y: torch.Tensor, y_dot: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Algorithm 1's inner loop on the bank's parameters, in place: ``(J0, J, iterations, rates)``
+        (``(B, N)``, ``(B, N)``, ``(B, N)`` long, the observers' ``zhat'`` or ``None``).
+
+        Without data-dependent branches, so it runs eagerly or compiled with the same result: all
+        ``max_iters`` rounds run, each masked to the agents still above ``delta_th`` (a round where no
+        agent is leaves every parameter and ``J`` as they were).
+        """
+        group = self.param_groups[0]
+        rate = group["alpha"] * group["dt"]
+        params = [q for _, q in self.trainable()]
         zhat = self.bank.zhat
+        self._rates = None
         J, dJ_dN = self.evaluate(y, y_dot)
         J0 = J
         iterations = torch.zeros_like(J, dtype=torch.long)
         for _ in range(group["max_iters"]):
             mask = J > group["delta_th"]  # (B, N)
-            if not bool(mask.any()):
-                break
             grads = self.bank.approximator.vjp(zhat, dJ_dN)
-            self._apply(group["params"], grads, mask, rate)
-            self.extra_update(y, mask)
-            iterations += mask
+            self._apply(params, grads, mask, rate)
+            self.extra_update(y, mask, params)
+            iterations = iterations + mask
             self._rates = None
-            J, dJ_dN = self.evaluate(y, y_dot)
-        if self._modify(group):
+            J_new, dJ_dN = self.evaluate(y, y_dot)
+            J = torch.where(mask, J_new, J)
+        if self._modify(group, params):
             self._rates = None
             J, _ = self.evaluate(y, y_dot)
-        return LawStepResult(J0, J, iterations, rates=self._rates)
+        return J0, J, iterations, self._rates
 
-    def _modify(self, group: dict) -> bool:
-        """The sigma-modification leak and the parameter projection; whether any parameter changed."""
-        changed = False
-        params = group["params"]
+    def _modify(self, group: dict, params: list[torch.Tensor]) -> bool:
+        """The sigma-modification leak and the parameter projection; whether they are on."""
         if self.sigma > 0:
-            for p in params:
-                p.mul_(1.0 - group["dt"] * self.sigma)
-            changed = True
+            for q in params:
+                q.mul_(1.0 - group["dt"] * self.sigma)
         if self.w_max is not None:
             B, N = self.bank.batch, self.bank.n_agents
-            sq = sum(p.detach().reshape(B, N, -1).square().sum(-1) for p in params)  # (B, N)
+            sq = sum(q.detach().reshape(B, N, -1).square().sum(-1) for q in params)  # (B, N)
             norm = sq.sqrt()
             scale = torch.where(norm > self.w_max, self.w_max / norm.clamp_min(1e-300), torch.ones_like(norm))
-            if bool((scale < 1).any()):
-                for p in params:
-                    p.mul_(scale.reshape(B, N, *([1] * (p.ndim - 2))).to(p.dtype))
-                changed = True
-        return changed
+            for q in params:
+                q.mul_(scale.reshape(B, N, *([1] * (q.ndim - 2))).to(q.dtype))
+        return self.sigma > 0 or self.w_max is not None
 
-    def checked_step(self, y: torch.Tensor, y_dot: torch.Tensor | None) -> LawStepResult:
-        """``step(y=y, y_dot=y_dot)`` for a ``y`` the caller has already checked (the simulators' call).
-
-        The shipped :meth:`step` then skips its check of ``y`` and, while no optimizer step hook is
-        registered, ``torch.optim.Optimizer.step``'s hook and profiling wrapper; an overridden
-        ``step`` is called as is.
-        """
+    def has_hooks(self) -> bool:
+        """Whether a step must run as an Optimizer step: step hooks are registered (on the law or globally)
+        or a subclass overrides ``step``."""
         step = type(self).step
-        if getattr(step, "__wrapped__", step) is not _SHIPPED_STEP:
-            return self.step(y=y, y_dot=y_dot)
-        if (
-            self._optimizer_step_pre_hooks
+        return bool(
+            getattr(step, "__wrapped__", step) is not _SHIPPED_STEP
+            or self._optimizer_step_pre_hooks
             or self._optimizer_step_post_hooks
             or getattr(_torch_optimizer, "_global_optimizer_pre_hooks", None)
             or getattr(_torch_optimizer, "_global_optimizer_post_hooks", None)
-            or torch.is_grad_enabled()
-        ):
-            return self.step(y=y, y_dot=y_dot, check=False)
-        return _RAW_STEP(self, y=y, y_dot=y_dot, check=False)
+        )
+
+    def __deepcopy__(self, memo: dict) -> ObserverLaw:
+        """A deep copy of every attribute (``torch.optim.Optimizer`` pickles only its groups and state), so a
+        copy of a module holding the law and its bank holds a law bound to the copied bank."""
+        new = object.__new__(type(self))
+        memo[id(self)] = new
+        for key, value in self.__dict__.items():
+            new.__dict__[key] = copy.deepcopy(value, memo)
+        return new
+
+    def checked_step(self, y: torch.Tensor, y_dot: torch.Tensor | None) -> LawStepResult:
+        """``step(y=y, y_dot=y_dot)`` for a ``y`` the caller has already checked (the simulators' call)."""
+        return self.step(y=y, y_dot=y_dot, check=False)
 
     def _step_closure(self, closure: Callable[[], torch.Tensor], rate: float, group: dict) -> LawStepResult:
         params = group["params"]
@@ -213,7 +244,7 @@ class ObserverLaw(torch.optim.Optimizer):
             grads = [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads, strict=True)]
             self._apply(params, grads, mask, rate)
             iterations += mask.long()
-        self._modify(group)
+        self._modify(group, params)
         with torch.enable_grad():
             J_after = closure().detach()
         return LawStepResult(J0, J_after, iterations)
@@ -225,5 +256,27 @@ class ObserverLaw(torch.optim.Optimizer):
             p.addcmul_(m, g, value=-rate)
 
 
-_SHIPPED_STEP = ObserverLaw.step  # the no_grad-decorated step, before Optimizer wraps a subclass's step
-_RAW_STEP = _SHIPPED_STEP.__wrapped__
+_VIEWS: dict[type, type] = {}
+
+
+def law_view(law: ObserverLaw) -> object:
+    """The law's objective and update as a plain object (not a ``torch.optim.Optimizer``) sharing the law's
+    attributes: what a compiled step calls, so that the compiled graph serves every law of the class
+    (``torch.compile`` ties a graph to the identity of an optimizer it reads, not to a plain object's).
+
+    The view's :meth:`~ObserverLaw.update` is the law's own, updating the same parameters in place."""
+    cls = type(law)
+    view_cls = _VIEWS.get(cls)
+    if view_cls is None:
+        attrs: dict[str, object] = {}
+        for klass in reversed(cls.__mro__):
+            if klass is object or issubclass(torch.optim.Optimizer, klass):
+                continue
+            attrs.update({k: v for k, v in vars(klass).items() if not k.startswith("__")})
+        view_cls = _VIEWS[cls] = type(f"{cls.__name__}View", (), attrs)
+    view = object.__new__(view_cls)
+    view.__dict__.update(law.__dict__)
+    return view
+
+
+_SHIPPED_STEP = ObserverLaw.step  # as defined here, before Optimizer wraps a subclass's step with its profiling hook

@@ -33,11 +33,11 @@ class StaticGradientLaw(ObserverLaw):
         direction = ytilde @ bank.C @ bank.A_c_inv  # (B, N, n): (ytilde^T C A_c^{-1})
         return 0.5 * ytilde.square().sum(-1), direction
 
-    def extra_update(self, y: torch.Tensor, mask: torch.Tensor) -> None:
+    def extra_update(self, y: torch.Tensor, mask: torch.Tensor, params: list[torch.Tensor]) -> None:
         if self.rho == 0.0:
             return
         group = self.param_groups[0]
         ynorm = (y - self.bank.zhat @ self.bank.C.T).norm(dim=-1) * mask  # (B, N)
-        for p in group["params"]:
+        for p in params:
             scale = ynorm.reshape(*ynorm.shape, *([1] * (p.ndim - 2)))
             p.sub_(group["alpha"] * group["dt"] * self.rho * scale * p)

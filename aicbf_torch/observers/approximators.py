@@ -38,11 +38,11 @@ class Approximator(nn.Module):
         ``v`` is ``(B, N, n)``; the result lists one tensor per parameter, shaped like it.
         Autograd by default; linear-in-weights networks override it in closed form.
         """
-        params = [p for p in self.parameters() if p.requires_grad]
-        with torch.enable_grad():
-            out = self(zhat.detach())  # (B, N, n)
-            grads = torch.autograd.grad(out, params, grad_outputs=v, allow_unused=True)
-        return [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads, strict=True)]
+        params = {name: p.detach() for name, p in self.named_parameters() if p.requires_grad}
+        zhat = zhat.detach()
+        _, pullback = torch.func.vjp(lambda theta: torch.func.functional_call(self, theta, (zhat,)), params)
+        (grads,) = pullback(v)
+        return list(grads.values())
 
     def weight_norms(self) -> torch.Tensor:
         """Frobenius norm of each agent's trainable parameters, ``(B, N)``."""

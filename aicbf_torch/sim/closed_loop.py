@@ -15,6 +15,7 @@ barrier evaluated on the true states with no margin (``h_true``).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -31,6 +32,7 @@ from ..compiling import compiled
 from ..control.controller import SafetyController
 from ..control.nominal import PDNominal
 from ..control.qp import QPStatus
+from ..control.rows import RowsAndCLF
 from ..dynamics.external import ExternalUAVs
 from ..dynamics.local import LOCAL_MODELS
 from ..exceptions import ConfigError, ShapeError
@@ -39,11 +41,10 @@ from ..laws.derivatives import OutputDerivative
 from ..observers.bank import ObserverBank
 from ..scenarios.config import ROBUST_MODES, ScenarioConfig
 from .metrics import RunningMetrics
-from .observer_run import observer_step
 from .record import SimulationRecord
 from .robust import RobustSource
 from .signals import SignalSource
-from .step import Plant
+from .step import ControlHalf, Plant
 
 
 @dataclass
@@ -220,43 +221,115 @@ def barrier_values(barrier: Barrier, x: torch.Tensor, z: torch.Tensor, margin: t
     return barrier.values(x, z, margin)
 
 
-@torch.no_grad()
-def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
-    """Run ``sim`` for ``config.T`` seconds; see the module docstring for one step."""
+@dataclass
+class LoopParts:
+    """What :func:`prepare` builds once per run: the two halves of a step (eager or compiled) and the
+    constants the loop reads.
+
+    Attributes:
+        plant: the integration step (:class:`~aicbf_torch.sim.step.Plant`), eager.
+        integrate: ``plant`` or its compiled forward.
+        control: the control half (:class:`~aicbf_torch.sim.step.ControlHalf`) of the estimate and oracle
+            modes, eager (``None`` in the robust modes).
+        control_steady: ``control`` or its compiled forward, used once the output derivative and the
+            margin's history exist (from the third sample; the first two run ``control`` eagerly).
+        robust: the robust modes' :class:`~aicbf_torch.sim.robust.RobustSource` (else ``None``).
+        uses_margin: whether the controller's rows read an estimation margin.
+        error_entries: the state entries whose estimation error the barrier's margin covers (``None``: all).
+        position: the local state's position entries.
+    """
+
+    plant: Plant
+    integrate: Callable[..., tuple[torch.Tensor, ...]]
+    control: ControlHalf | None
+    control_steady: Callable[..., tuple[dict, tuple]] | None
+    robust: RobustSource | None
+    uses_margin: bool
+    error_entries: list[int] | None
+    position: list[int]
+
+
+def prepare(sim: Simulation) -> LoopParts:
+    """Build the run's step halves once (compiled when ``config.compile``: one compile per structure and
+    process, :func:`aicbf_torch.compiling.compiled`) and reset the controller and the derivative."""
     cfg = sim.config
     bank, controller, local, external = sim.bank, sim.controller, sim.local, sim.external
-    plant = Plant(local, external, bank, cfg.integrator, cfg.dt)
-    integrate = compiled(plant) if cfg.compile else plant
-    controller.compile(cfg.compile)
-    C = bank.C
-    CT = C.T
-    pos = list(local.position_indices)
-    contiguous = pos == list(range(pos[0], pos[0] + len(pos)))
-    pos_sel = slice(pos[0], pos[0] + len(pos)) if contiguous else pos
-    x, z = sim.x0.clone(), sim.z0.clone()
-    gamma = controller.config.gamma
-    steps = cfg.steps
     controller.reset()
-    sim.derivative.reset()
-    needs_rates = (sim.law is not None and controller.barrier.relative_degree == 2
-                   and cfg.mode not in ("oracle", *ROBUST_MODES))  # only the estimate rows read theta'
-
-    learned_named = [(n, p) for n, p in bank.approximator.named_parameters() if p.requires_grad] if needs_rates else []
-    learned = [p for _, p in learned_named]
-    use_margin = controller.barrier.produces_rows and controller.barrier.uses_margin and not sim.drop_margin
-    source = SignalSource(
-        mode=cfg.mode,
-        bank=bank,
-        external=external,
-        relative_degree=controller.barrier.relative_degree,
-        gamma=gamma,
-        dt=cfg.dt,
-        use_margin=use_margin,
-        margin_rate=controller.config.margin_rate,
-        compile=cfg.compile,
+    if sim.derivative is not None:
+        sim.derivative.reset()
+    plant = Plant(local, external, bank, cfg.integrator, cfg.dt)
+    barrier = controller.barrier
+    uses_margin = barrier.produces_rows and barrier.uses_margin and not sim.drop_margin
+    error_entries = getattr(barrier, "error_indices", None)
+    control = robust = None
+    if cfg.mode in ROBUST_MODES:
+        robust = RobustSource(mode=cfg.mode, bank=bank, settings=cfg.robust,
+                              position_indices=controller.config.position_indices,
+                              velocity_indices=controller.config.velocity_indices, dt=cfg.dt)
+        uses_margin = False
+    else:
+        signals = SignalSource(mode=cfg.mode, bank=bank, external=external, relative_degree=barrier.relative_degree,
+                               gamma=controller.config.gamma, dt=cfg.dt, use_margin=uses_margin,
+                               margin_rate=controller.config.margin_rate)
+        needs_rates = sim.law is not None and barrier.relative_degree == 2 and cfg.mode != "oracle"
+        control = ControlHalf(bank=bank, law=sim.law, signals=signals, rows=controller.rows_module(),
+                              nominal=controller.nominal, safety_barrier=sim.safety_barrier,
+                              position_indices=list(local.position_indices), needs_rates=needs_rates,
+                              optimizer_step=sim.law is not None and sim.law.has_hooks())
+    compile_control = cfg.compile and control is not None and not control.optimizer_step
+    return LoopParts(
+        plant=plant,
+        integrate=compiled(plant) if cfg.compile else plant,
+        control=control,
+        control_steady=compiled(control) if compile_control else control,
+        robust=robust,
+        uses_margin=uses_margin,
+        error_entries=None if error_entries is None else list(error_entries),
+        position=list(local.position_indices),
     )
+
+
+class StepTimer:
+    """Wall time per section of the loop's steps (``measure``, ``control``, ``qp``, ``metrics``,
+    ``integrate``), for :func:`run_simulation`'s ``timer``: ``totals[name]`` in seconds over the run."""
+
+    def __init__(self) -> None:
+        self.totals: dict[str, float] = {}
+        self._name: str | None = None
+        self._started = 0.0
+
+    def __call__(self, name: str) -> StepTimer:
+        self._name = name
+        return self
+
+    def __enter__(self) -> None:
+        self._started = time.perf_counter()
+
+    def __exit__(self, *exc: object) -> None:
+        self.totals[self._name] = self.totals.get(self._name, 0.0) + time.perf_counter() - self._started
+
+
+class _NoTimer:
+    def __call__(self, name: str) -> contextlib.nullcontext:
+        return _NULL
+
+
+_NULL = contextlib.nullcontext()
+
+
+@torch.no_grad()
+def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | None = None) -> SimulationResult:
+    """Run ``sim`` for ``config.T`` seconds; see the module docstring for one step. ``timer`` collects the
+    wall time of each section of the steps."""
+    cfg = sim.config
+    parts = prepare(sim)
+    section = timer if timer is not None else _NoTimer()
+    bank, controller, external = sim.bank, sim.controller, sim.external
+    CT = bank.C.T
+    pos = parts.position
+    x, z = sim.x0.clone(), sim.z0.clone()
+    steps = cfg.steps
     metrics = RunningMetrics(cfg.batch, cfg.n_agents, like=x, safety_radius=cfg.safety_radius)
-    no_margin = x.new_zeros(cfg.batch, cfg.n_agents)  # (B, N), read only
     rec: dict[str, list[torch.Tensor]] = {k: [] for k in RECORDED_TENSORS}
     rec_t: list[float] = []
     weight_t: list[float] = []
@@ -266,33 +339,40 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
         from tqdm.auto import tqdm
 
         iterator = tqdm(iterator, desc=cfg.name, unit="step", leave=False)
-    robust = None
+    robust = parts.robust
     vel_sel = list(controller.config.velocity_indices)
     unbounded = x.new_full((cfg.batch, cfg.n_agents), math.nan)  # (B, N): no robust bound in this mode
     bounds = (unbounded,) * 5
-    if cfg.mode in ROBUST_MODES:
-        robust = RobustSource(mode=cfg.mode, bank=bank, settings=cfg.robust,
-                              position_indices=controller.config.position_indices,
-                              velocity_indices=controller.config.velocity_indices, dt=cfg.dt)
-    error_entries = getattr(controller.barrier, "error_indices", None)
-    if error_entries is not None:
-        error_entries = list(error_entries)
+    no_margin = x.new_zeros(cfg.batch, cfg.n_agents)  # (B, N), read only
+    history: tuple = (None, None)
     per_scenario_nonfinite = torch.zeros(cfg.batch, dtype=torch.long)
     started = time.perf_counter()
     t = 0.0
     for k in iterator:
-        y = z @ CT  # (B, N, p)
-        z_dot = external(z, t)
-        before = [p.detach().clone() for p in learned] if learned else None
-        law_result, y_dot = observer_step(bank, sim.law, sim.derivative, y, z_dot @ CT)
-        param_rates = ({name: (p.detach() - b) / cfg.dt for (name, p), b in zip(learned_named, before, strict=True)}
-                       if before is not None else None)
-        zhat_dot = law_result.rates if law_result is not None and law_result.rates is not None else None
-        if zhat_dot is None:
-            zhat_dot = bank.rates(bank.zhat, y)  # (B, N, n)
-        zhat = bank.zhat.clone()
-        ytilde = y - zhat @ CT  # (B, N, p)
-        if robust is not None:
+        with section("measure"):
+            tt = torch.tensor(t, dtype=x.dtype, device=x.device)
+            y = z @ CT  # (B, N, p)
+            z_dot = external(z, tt)
+            bank.check_measurement(y)
+            y_dot = sim.derivative.update(y, z_dot @ CT) if sim.derivative is not None else None
+            if y_dot is not None:
+                bank.check_finite("output derivative y_dot", y_dot)
+        if robust is None:
+            steady = y_dot is not None and history[1] is not None
+            with section("control"):
+                out, history = (parts.control_steady if steady else parts.control)(x, z, z_dot, y, y_dot, tt,
+                                                                                  history)
+            with section("qp"):
+                rows, clf_terms, _, _ = RowsAndCLF.unpack(out["rows"])
+                result = controller.solve(x, rows, clf_terms, out["u_nom"])
+            zhat, zhat_dot, margin, objective = out["zhat"], out["zhat_dot"], out["margin"], out["objective"]
+            h_true, distance = out["h_true"], out["distance"]
+        else:
+            law_result = sim.law.checked_step(y, y_dot) if sim.law is not None else None
+            zhat_dot = law_result.rates if law_result is not None and law_result.rates is not None else None
+            if zhat_dot is None:
+                zhat_dot = bank.rates(bank.zhat, y)  # (B, N, n)
+            zhat = bank.zhat.clone()
             rsig = robust(y)
             result = controller.step_robust(x, rsig)
             err_v = torch.linalg.vector_norm(z[..., vel_sel] - rsig.v_hat, dim=-1)  # (B, N)
@@ -301,63 +381,56 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
             # the rows' worst-case terms: -eps_a in psi' and -eps_v (psi) and -k1 eps_v (psi') through a(psi)
             gains = controller.alpha1.gain + getattr(controller.class_k, "gain", 1.0)
             bounds = (rsig.eps_v, rsig.eps_a, err_v, err_a, rsig.eps_a + gains * rsig.eps_v)
-        else:
-            signals = source(t=t, z=z, z_dot=z_dot, y=y, y_dot=y_dot, zhat=zhat, zhat_dot=zhat_dot, ytilde=ytilde,
-                             param_rates=param_rates)
-            result = controller.step_signals(x, signals)
-        u = result.u
-        margin = estimation_margin(ytilde, gamma)  # (B, N)
-        h_true = barrier_values(sim.safety_barrier, x, z, no_margin)
-        if controller.barrier.produces_rows and result.h is not None:
-            h_est = result.h
-        else:
-            h_est = h_true
-        distance = torch.linalg.vector_norm(x[:, None, pos_sel] - z[..., pos_sel], dim=-1)  # (B, N)
-        status = result.status_code.to(x.device)
-        if result.nonfinite is not None:
-            per_scenario_nonfinite += result.nonfinite.cpu()
-        metrics.update(z=z, zhat=zhat, margin=margin, h_true=h_true, h_est=h_est, distance=distance,
-                       status=result.codes if result.codes is not None else status, pos=pos_sel,
-                       delta=result.delta, t=t, error_entries=error_entries,
-                       psi=controller.last_rows.psi if controller.last_rows is not None else None,
-                       own_barrier=controller.barrier.produces_rows)
-        if k % cfg.record_every == 0 or k == steps:
-            # every tensor here is fresh this step and never written to afterwards: no copies needed
-            sample = dict(
-                x=x,
-                z=z,
-                zhat=zhat,
-                weight_norm=bank.weight_norms(),
-                h_true=h_true,
-                h_est=h_est,
-                margin=margin,
-                distance=distance,
-                delta=result.delta.to(x.dtype),
-                u=u,
-                u_nom=result.u_nom,
-                qp_status=status,
-                objective=law_result.objective_before if law_result is not None else torch.zeros_like(margin),
-                bound_v=bounds[0],
-                bound_a=bounds[1],
-                error_v=bounds[2],
-                error_a=bounds[3],
-                robust_term=bounds[4],
-            )
-            for name in RECORDED_TENSORS:
-                value = sample[name]
-                rec[name].append(value.detach() if value.requires_grad else value)
-            rec_t.append(t)
-        if k % cfg.weight_snapshot_every == 0 or k == steps:
-            metrics.update_stability(bank.field_jacobian(zhat))
-            weight_t.append(t)
-            flat_w = [p.detach().reshape(cfg.batch, cfg.n_agents, -1) for p in bank.approximator.parameters()]
-            weights.append(torch.cat(flat_w, dim=-1).clone())
-        if k == steps:
-            break
-
-        tt = torch.tensor(t, dtype=x.dtype, device=x.device)
-        x, z, zhat_next = integrate(x, z, bank.zhat, u, tt, z_dot, zhat_dot)
-        bank.zhat.copy_(zhat_next)
+            margin = estimation_margin(y - zhat @ CT, controller.config.gamma)  # (B, N)
+            objective = law_result.objective_before if law_result is not None else torch.zeros_like(margin)
+            h_true = barrier_values(sim.safety_barrier, x, z, no_margin)
+            distance = torch.linalg.vector_norm(x[:, None, pos] - z[..., pos], dim=-1)  # (B, N)
+        with section("metrics"):
+            u = result.u
+            h_est = result.h if controller.barrier.produces_rows and result.h is not None else h_true
+            status = result.status_code.to(x.device)
+            if result.nonfinite is not None:
+                per_scenario_nonfinite += result.nonfinite.cpu()
+            metrics.update(z=z, zhat=zhat, margin=margin, h_true=h_true, h_est=h_est, distance=distance,
+                           status=result.codes if result.codes is not None else status, pos=pos,
+                           delta=result.delta, t=t, error_entries=parts.error_entries,
+                           psi=controller.last_rows.psi if controller.last_rows is not None else None,
+                           own_barrier=controller.barrier.produces_rows)
+            if k % cfg.record_every == 0 or k == steps:
+                # every tensor here is fresh this step and never written to afterwards: no copies needed
+                sample = dict(
+                    x=x,
+                    z=z,
+                    zhat=zhat,
+                    weight_norm=bank.weight_norms(),
+                    h_true=h_true,
+                    h_est=h_est,
+                    margin=margin,
+                    distance=distance,
+                    delta=result.delta.to(x.dtype),
+                    u=u,
+                    u_nom=result.u_nom,
+                    qp_status=status,
+                    objective=objective,
+                    bound_v=bounds[0],
+                    bound_a=bounds[1],
+                    error_v=bounds[2],
+                    error_a=bounds[3],
+                    robust_term=bounds[4],
+                )
+                for name in RECORDED_TENSORS:
+                    rec[name].append(sample[name])
+                rec_t.append(t)
+            if k % cfg.weight_snapshot_every == 0 or k == steps:
+                metrics.update_stability(bank.field_jacobian(zhat))
+                weight_t.append(t)
+                flat_w = [p.detach().reshape(cfg.batch, cfg.n_agents, -1) for p in bank.approximator.parameters()]
+                weights.append(torch.cat(flat_w, dim=-1).clone())
+            if k == steps:
+                break
+        with section("integrate"):
+            x, z, zhat_next = parts.integrate(x, z, bank.zhat, u, tt, z_dot, zhat_dot)
+            bank.zhat.copy_(zhat_next)
         t = (k + 1) * cfg.dt
     wall = time.perf_counter() - started
     record = SimulationRecord(
@@ -378,8 +451,7 @@ def run_simulation(sim: Simulation, progress: bool = False) -> SimulationResult:
             agent_names=cfg.external.names or [f"UAV-{i + 1}" for i in range(cfg.n_agents)],
         ),
     )
-    summaries = metrics.summaries(cfg, record, wall_time_s=wall, configs=sim.configs,
-                                  uses_margin=use_margin and robust is None)
+    summaries = metrics.summaries(cfg, record, wall_time_s=wall, configs=sim.configs, uses_margin=parts.uses_margin)
     for summary, count in zip(summaries, per_scenario_nonfinite.tolist(), strict=True):
         summary["nonfinite_rows_steps"] = int(count)
     return SimulationResult(cfg, record, summaries, bank, sim.law, wall)

@@ -29,14 +29,12 @@ A barrier ``h(x, zhat, margin)`` of relative degree 2 is enforced through
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from ..barriers.margin import estimation_margin
-from ..compiling import compiled
 from ..observers.bank import ObserverBank
 
 
@@ -59,31 +57,24 @@ class BarrierSignals:
     margin_ddot: torch.Tensor | None
 
 
-class SampledRates:
+MarginHistory = tuple[torch.Tensor | None, torch.Tensor | None]
+"""The last margin sample and its last backward rate ``(B, N)`` each (``None`` until they exist)."""
+
+
+def sampled_rates(value: torch.Tensor, history: MarginHistory, dt: float) -> tuple[torch.Tensor, torch.Tensor,
+                                                                                     MarginHistory]:
     """Backward first and second differences of a signal sampled every ``dt`` seconds.
 
-    ``update(s_k)`` returns ``((s_k - s_{k-1}) / dt, (s_k - 2 s_{k-1} + s_{k-2}) / dt^2)``, each zero
-    until enough samples exist.
+    ``((s_k - s_{k-1}) / dt, (s_k - 2 s_{k-1} + s_{k-2}) / dt^2, new history)``, each rate zero until
+    enough samples exist; ``history`` is ``(s_{k-1}, its rate)`` as returned by the previous call.
     """
-
-    def __init__(self, dt: float) -> None:
-        self.dt = float(dt)
-        self.reset()
-
-    def reset(self) -> None:
-        self._last: torch.Tensor | None = None
-        self._last_rate: torch.Tensor | None = None
-
-    def update(self, value: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if self._last is None:
-            rate = torch.zeros_like(value)
-            second = torch.zeros_like(value)
-        else:
-            rate = (value - self._last) / self.dt
-            second = torch.zeros_like(value) if self._last_rate is None else (rate - self._last_rate) / self.dt
-            self._last_rate = rate
-        self._last = value.clone()
-        return rate, second
+    last, last_rate = history
+    if last is None:
+        zero = torch.zeros_like(value)
+        return zero, zero, (value, None)
+    rate = (value - last) / dt
+    second = torch.zeros_like(value) if last_rate is None else (rate - last_rate) / dt
+    return rate, second, (value, rate)
 
 
 def observer_acceleration(
@@ -148,8 +139,9 @@ class TrueAcceleration(nn.Module):
         return true_acceleration(self.external, z, z_dot, t)
 
 
-class SignalSource:
-    """Builds :class:`BarrierSignals` each step for one run (see the module docstring).
+class SignalSource(nn.Module):
+    """Builds :class:`BarrierSignals` each step (see the module docstring); a pure forward, the margin's
+    sample history passed in and returned.
 
     Args:
         mode: ``oracle`` (true states and dynamics) or anything else (the observers' estimates).
@@ -160,8 +152,6 @@ class SignalSource:
         dt: the control step.
         use_margin: ``False`` gives a zero margin (``cbf`` mode, or a barrier without margin).
         margin_rate: ``False`` drops the margin's rates (``ControllerConfig.margin_rate``).
-        compile: evaluate ``zhat''`` (or the oracle's ``z''``) through the compiled JVP
-            (:func:`aicbf_torch.compiling.compiled`).
     """
 
     def __init__(
@@ -175,26 +165,19 @@ class SignalSource:
         dt: float,
         use_margin: bool,
         margin_rate: bool,
-        compile: bool = False,
     ) -> None:
+        super().__init__()
         self.oracle = mode == "oracle"
-        self.bank, self.external = bank, external
+        self.acceleration, self.truth = ObserverAcceleration(bank), TrueAcceleration(external)
         self.second_order = relative_degree == 2
-        self.gamma = gamma
+        self.gamma = float(gamma)
         self.use_margin = use_margin and not self.oracle
         self.margin_rate = margin_rate
-        self.rates = SampledRates(dt)
-        acceleration, truth = ObserverAcceleration(bank), TrueAcceleration(external)
-        self.acceleration: Callable[..., torch.Tensor] = compiled(acceleration) if compile else acceleration
-        self.true_acceleration: Callable[..., torch.Tensor] = compiled(truth) if compile else truth
+        self.dt = float(dt)
 
-    def reset(self) -> None:
-        self.rates.reset()
-
-    def __call__(
+    def forward(
         self,
-        *,
-        t: float,
+        t: torch.Tensor,
         z: torch.Tensor,
         z_dot: torch.Tensor,
         y: torch.Tensor,
@@ -202,28 +185,28 @@ class SignalSource:
         zhat: torch.Tensor,
         zhat_dot: torch.Tensor,
         ytilde: torch.Tensor,
-        param_rates: dict[str, torch.Tensor] | None = None,
-    ) -> BarrierSignals:
-        """The signals at sample time ``t`` from the true ``z, z' (B, N, n)`` (oracle only), the outputs
+        param_rates: dict[str, torch.Tensor] | None,
+        history: MarginHistory,
+    ) -> tuple[BarrierSignals, MarginHistory]:
+        """The signals at sample time ``t ()`` from the true ``z, z' (B, N, n)`` (oracle only), the outputs
         ``y (B, N, p)`` with their estimated rate ``y'`` (``None`` before the second sample: then
-        ``y' = C zhat'``, no innovation rate), the estimates ``zhat, zhat'``, ``ytilde (B, N, p)`` and
-        the learning law's parameter rates (see :func:`observer_acceleration`)."""
+        ``y' = C zhat'``, no innovation rate), the estimates ``zhat, zhat'``, ``ytilde (B, N, p)``, the
+        learning law's parameter rates (see :func:`observer_acceleration`) and the margin's history."""
         zeros = ytilde.new_zeros(ytilde.shape[:-1])  # (B, N)
         if self.oracle:
-            tt = torch.as_tensor(t, dtype=z.dtype, device=z.device)
-            zdd = self.true_acceleration(z, z_dot, tt) if self.second_order else None
+            zdd = self.truth(z, z_dot, t) if self.second_order else None
             rate = zeros if self.margin_rate else None
-            return BarrierSignals(z, z_dot, zdd, zeros, rate, rate)
+            return BarrierSignals(z, z_dot, zdd, zeros, rate, rate), history
         zdd = None
         if self.second_order:
             if y_dot is None:
-                y_dot = zhat_dot @ self.bank.C.T
+                y_dot = zhat_dot @ self.acceleration.bank.C.T
             zdd = self.acceleration(zhat, y, zhat_dot, y_dot, param_rates)
         if not self.use_margin:
             rate = zeros if self.margin_rate else None
-            return BarrierSignals(zhat, zhat_dot, zdd, zeros, rate, rate)
+            return BarrierSignals(zhat, zhat_dot, zdd, zeros, rate, rate), history
         margin = estimation_margin(ytilde, self.gamma)  # (B, N)
         if not self.margin_rate:
-            return BarrierSignals(zhat, zhat_dot, zdd, margin, None, None)
-        margin_dot, margin_ddot = self.rates.update(margin)
-        return BarrierSignals(zhat, zhat_dot, zdd, margin, margin_dot, margin_ddot)
+            return BarrierSignals(zhat, zhat_dot, zdd, margin, None, None), history
+        margin_dot, margin_ddot, history = sampled_rates(margin, history, self.dt)
+        return BarrierSignals(zhat, zhat_dot, zdd, margin, margin_dot, margin_ddot), history

@@ -18,8 +18,13 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
+from ..barriers.base import Barrier
+from ..barriers.margin import estimation_margin
+from ..control.rows import RowsAndCLF
+from ..laws.base import LawStepResult, ObserverLaw, law_view
 from ..observers.bank import ObserverBank
 from .integrators import INTEGRATORS
+from .signals import MarginHistory, SignalSource
 
 
 class Plant(nn.Module):
@@ -74,4 +79,81 @@ def _accepts_k1(step_fn: Callable) -> bool:
         return False
 
 
-__all__ = ["Plant"]
+class ControlHalf(nn.Module):
+    """One sample's torch work before the QP, in the estimate and oracle modes: the learning law's step,
+    the observers' rates, the barrier signals, the rows with the CLF terms, the nominal input and the
+    true-state quantities the metrics read.
+
+    ``forward(x, z, z_dot, y, y_dot, t, history) -> dict`` of tensors (keys in :data:`CONTROL_OUTPUTS`)
+    and the margin's new history; it updates the bank's learned parameters in place (the law's step) and
+    depends otherwise only on its inputs and the modules' tensors, so it runs eagerly or compiled.
+
+    Args:
+        bank: the observer bank.
+        law: the learning law (``None``: no learning).
+        signals: the :class:`~aicbf_torch.sim.signals.SignalSource`.
+        rows: the controller's :class:`~aicbf_torch.control.rows.RowsAndCLF`.
+        nominal: the nominal controller.
+        safety_barrier: the barrier on true states, no margin (``h_true``).
+        position_indices: the local state's position entries.
+        needs_rates: whether the rows read the law's parameter rates.
+        optimizer_step: run the law as ``law.step`` (an Optimizer step, hooks included) instead of its
+            :meth:`~aicbf_torch.laws.base.ObserverLaw.update`.
+    """
+
+    def __init__(self, *, bank: ObserverBank, law: ObserverLaw | None, signals: SignalSource, rows: RowsAndCLF,
+                 nominal: nn.Module, safety_barrier: Barrier, position_indices: list[int], needs_rates: bool,
+                 optimizer_step: bool) -> None:
+        super().__init__()
+        self.bank, self.signals, self.rows, self.nominal = bank, signals, rows, nominal
+        self.law = law
+        self.core = law_view(law) if law is not None else None
+        self.learning = law is not None
+        self.safety_barrier = safety_barrier
+        self.position_indices = list(position_indices)
+        self.needs_rates = needs_rates
+        self.optimizer_step = optimizer_step
+
+    def _law_step(self, y: torch.Tensor, y_dot: torch.Tensor | None) -> tuple[LawStepResult | None, dict | None]:
+        if not self.learning:
+            return None, None
+        law = self.core
+        learned = law.trainable() if self.needs_rates else []
+        before = [q.clone() for _, q in learned]
+        if self.optimizer_step or y_dot is None:
+            result = self.law.step(y=y, y_dot=y_dot, check=False)
+        else:
+            J0, J, iterations, rates = self.core.update(y, y_dot)
+            result = LawStepResult(J0, J, iterations, rates=rates)
+        if not self.needs_rates:
+            return result, None
+        dt = law.param_groups[0]["dt"]
+        return result, {name: (q - b) / dt for (name, q), b in zip(law.trainable(), before, strict=True)}
+
+    def forward(self, x: torch.Tensor, z: torch.Tensor, z_dot: torch.Tensor, y: torch.Tensor,
+                y_dot: torch.Tensor | None, t: torch.Tensor, history: MarginHistory) -> tuple[dict, MarginHistory]:
+        bank = self.bank
+        law_result, param_rates = self._law_step(y, y_dot)
+        zhat_dot = law_result.rates if law_result is not None and law_result.rates is not None else None
+        if zhat_dot is None:
+            zhat_dot = bank.rates(bank.zhat, y)  # (B, N, n)
+        zhat = bank.zhat.clone()
+        ytilde = y - zhat @ bank.C.T  # (B, N, p)
+        s, history = self.signals(t, z, z_dot, y, y_dot, zhat, zhat_dot, ytilde, param_rates, history)
+        row_tensors = self.rows(x, s.zhat, s.zhat_dot, s.zhat_ddot, s.margin, s.margin_dot, s.margin_ddot)
+        margin = estimation_margin(ytilde, self.signals.gamma)  # (B, N)
+        pos = self.position_indices
+        out = dict(
+            zhat=zhat,
+            zhat_dot=zhat_dot,
+            margin=margin,
+            rows=row_tensors,
+            u_nom=self.nominal(x),
+            h_true=self.safety_barrier.values(x, z, torch.zeros_like(margin)),
+            distance=torch.linalg.vector_norm(x[:, None, pos] - z[..., pos], dim=-1),  # (B, N)
+            objective=law_result.objective_before if law_result is not None else torch.zeros_like(margin),
+        )
+        return out, history
+
+
+__all__ = ["ControlHalf", "Plant"]
