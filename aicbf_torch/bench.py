@@ -1,56 +1,59 @@
-"""``aicbf bench``: per-step costs of the closed loop and the four ratios of issue 7.
+"""``aicbf bench``: the closed loop's per-step cost, stage by stage, against the same loop in JAX.
 
-Measured in one run, on the paper scenario unless said otherwise:
+Measured in one process, one torch thread, float64, on ``paper/full-output`` unless said otherwise:
 
-- the full closed-loop step (observers + law + barrier rows + CLF + QP + metrics + record + RK4),
-  one scenario, with a breakdown (observer and law, barrier rows with the CLF terms, QP build,
-  QP solve);
-- the bare PIQP solve of the same QPs, replayed from the run through PIQP's own Python API
-  (``piqp.DenseSolver.setup`` + ``solve`` on one reused solver object, the toolkit's settings);
-- the per-scenario step cost at B = 1, 64, 1024 (``solver="auto"``: PIQP below
-  :data:`~aicbf_torch.control.qp.AUTO_BATCH_THRESHOLD`, the batched torch solver above);
-- the step cost at N = 1, 4, 16, 64 external agents (``random-N`` scenarios, B = 1);
-- the numpy + cvxpy reference of ``benchmarks/numpy_cvxpy_reference.py`` (cvxpy problem rebuilt
-  every step; the parametrised variant is reported as extra information).
+- **stages at B = 1**: the eager step and the compiled step (``ScenarioConfig.compile``), each with its
+  breakdown by section (:class:`~aicbf_torch.sim.closed_loop.StepTimer`: measurement, control half,
+  QP, metrics and record, integration), the compile time of a cold start and of a second run;
+- the bare PIQP solve of the same QPs, replayed through PIQP's own Python API;
+- **B = 1024** (copies with the external starts jittered by up to 5 cm, ``solver="auto"``: the batched
+  torch interior point), per scenario-step; **N = 64** external agents (``random-64``, seed 0), B = 1;
+- an **MLP observer** and a **FunctionBarrier** (the position barrier written as a one-pair function,
+  derivatives by autodiff) against the shipped ones, per step;
+- the **JAX peer** (``benchmarks/jax_peer.py``: jit + ``lax.scan``, cbfpy's rows, qpax) when jax, cbfpy
+  and qpax are installed (``pip install 'aicbf-torch[peers]'``), with its agreement with the toolkit;
+- the numpy + cvxpy reference (``benchmarks/numpy_cvxpy_reference.py``) when cvxpy is installed.
 
-As extra information (not the targets' definition, which is B = 1), ``per_scenario_at_b1024``
-relates the B = 1024 run's per-scenario step cost to the bare PIQP solve and to the reference.
-
-Every time is the median over ``repeats`` runs of the mean per-step wall time of a run (the
-first run of each configuration is a discarded warm-up). Torch runs on one thread
-(``torch.set_num_threads(1)``) unless ``threads`` says otherwise: the per-step tensors are tiny,
-and a second thread only adds synchronisation.
+The ratios in :data:`TARGETS` take the faster torch stage. Every time is the median over ``repeats``
+runs of the mean per-step wall time of the run's loop (after a discarded warm-up run, which also
+compiles); the reference files are loaded by path (``importlib``), not through ``sys.path``.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
 import statistics
 import subprocess
-import sys
 import time
 import warnings
-from collections.abc import Callable
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from . import compiling
 from .scenarios import get_scenario
 from .scenarios.config import ScenarioConfig
 from .sim import closed_loop
 
 TARGETS = {
-    "p1_step_over_bare_piqp": ("<=", 3.0),
-    "speedup_vs_numpy_cvxpy": (">=", 25.0),
-    "p2_b1024_over_b1": ("<=", 0.05),
-    "p3_n64_over_n4": ("<=", 3.0),
+    "b1_over_jax_scan": ("<=", 1.0),
+    "b1024_over_jax_vmap": ("<=", 0.8),
+    "n64_over_jax": ("<=", 1.0),
+    "mlp_over_shipped": ("<=", 1.5),
+    "function_barrier_over_shipped": ("<=", 1.5),
 }
+"""Ratio -> (comparison, bound): torch per-step cost over the JAX peer's (the whole rollout scanned at B = 1,
+the vmapped scan per scenario-step at B = 1024, the scan at N = 64) and a user network or barrier over the
+shipped one."""
+
+SCENARIO = "paper/full-output"
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 def machine_info() -> dict[str, Any]:
@@ -76,74 +79,35 @@ def machine_info() -> dict[str, Any]:
     }
 
 
-class _Timers:
-    """Accumulated wall time of wrapped callables, by label."""
+class _QPLog(closed_loop.StepTimer):
+    """A step timer that also keeps every QP's inputs (for the bare PIQP replay)."""
 
     def __init__(self) -> None:
-        self.total: dict[str, float] = {}
+        super().__init__()
+        self.qps: list[tuple[np.ndarray, ...]] = []
 
-    def wrap(self, label: str, fn: Callable) -> Callable:
-        def timed(*args: Any, **kwargs: Any) -> Any:
-            t0 = time.perf_counter()
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                self.total[label] = self.total.get(label, 0.0) + time.perf_counter() - t0
-
-        return timed
+    def on_qp(self, rows: Any, clf_terms: Any, u_nom: torch.Tensor, clf_rate: float) -> None:
+        self.qps.append(tuple(np.array(a.detach().cpu().numpy(), copy=True) for a in (
+            rows.Lg_h, rows.drift, clf_terms.Lg_V, clf_terms.Lf_V + clf_rate * clf_terms.V, u_nom)))
 
 
-@contextmanager
-def _instrumented(sim: closed_loop.Simulation, timers: _Timers, qp_log: list | None):
-    """Time the parts of ``sim``'s step (instance attributes only; removed afterwards)."""
-    controller, qp = sim.controller, sim.controller.qp
-    solve = qp.solve
-    backend_time = [0.0]
-
-    def logged_solve(*args: Any, **kwargs: Any):
-        result = solve(*args, **kwargs)
-        backend_time[0] += result.solve_time
-        if qp_log is not None:
-            qp_log.append(tuple(np.array(a.detach().cpu().numpy(), copy=True) for a in args[:5]))
-        return result
-
-    original_observer_step = closed_loop.observer_step
-    closed_loop.observer_step = timers.wrap("observer_and_law", original_observer_step)
-    controller._rows = timers.wrap("barrier_rows_and_clf", controller._rows)
-    qp.solve = timers.wrap("qp_total", logged_solve)
-    try:
-        yield backend_time
-    finally:
-        closed_loop.observer_step = original_observer_step
-        del controller._rows
-        del qp.solve
+def _run_once(cfg: ScenarioConfig, timer: closed_loop.StepTimer | None = None, **parts: Any) -> float:
+    """Seconds per control step of one run's loop (``run_simulation`` makes ``steps + 1`` of them)."""
+    sim = closed_loop.build_simulation(cfg, **parts)
+    return closed_loop.run_simulation(sim, timer=timer).wall_time_s / (cfg.steps + 1)
 
 
-def _run_once(cfg: ScenarioConfig, instrument: bool = False, qp_log: list | None = None) -> dict[str, float]:
-    sim = closed_loop.build_simulation(cfg)
-    steps = cfg.steps + 1  # run_simulation makes steps + 1 control steps (the last one without integration)
-    if not instrument:
-        result = closed_loop.run_simulation(sim)
-        return {"step_s": result.wall_time_s / steps}
-    timers = _Timers()
-    with _instrumented(sim, timers, qp_log) as backend_time:
-        result = closed_loop.run_simulation(sim)
-    parts = {k: v / steps for k, v in timers.total.items()}
-    qp_solve = backend_time[0] / steps
-    return {
-        "step_s": result.wall_time_s / steps,
-        "observer_and_law_s": parts.get("observer_and_law", 0.0),
-        "barrier_rows_and_clf_s": parts.get("barrier_rows_and_clf", 0.0),
-        "qp_build_s": parts.get("qp_total", 0.0) - qp_solve,
-        "qp_solve_s": qp_solve,
-    }
-
-
-def measure(cfg: ScenarioConfig, repeats: int, instrument: bool = False) -> dict[str, float]:
-    """Median over ``repeats`` runs (after one warm-up) of each per-step mean, in microseconds."""
-    _run_once(cfg.replace(T=min(cfg.T, 5 * cfg.dt)))
-    runs = [_run_once(cfg, instrument=instrument) for _ in range(repeats)]
-    return {k[:-2] + "_us": 1e6 * statistics.median(r[k] for r in runs) for k in runs[0]}
+def measure(cfg: ScenarioConfig, repeats: int, breakdown: bool = False, **parts: Any) -> dict[str, Any]:
+    """``step_us``: the median over ``repeats`` runs (after a warm-up run) of the mean per-step wall time;
+    with ``breakdown``, ``breakdown_us`` by section of one more, timed run. ``parts`` go to
+    :func:`~aicbf_torch.sim.closed_loop.build_simulation` (a user network or barrier)."""
+    _run_once(cfg.replace(T=min(cfg.T, 30 * cfg.dt)), **parts)
+    out: dict[str, Any] = {"step_us": 1e6 * statistics.median(_run_once(cfg, **parts) for _ in range(repeats))}
+    if breakdown:
+        timer = closed_loop.StepTimer()
+        _run_once(cfg, timer=timer, **parts)
+        out["breakdown_us"] = {k: 1e6 * v / (cfg.steps + 1) for k, v in timer.totals.items()}
+    return out
 
 
 def replay_bare_piqp(qps: list[tuple[np.ndarray, ...]], p: float, options: dict[str, Any], repeats: int) -> float:
@@ -183,13 +147,21 @@ def replay_bare_piqp(qps: list[tuple[np.ndarray, ...]], p: float, options: dict[
     return 1e6 * statistics.median(times)
 
 
+def _load(name: str) -> Any:
+    """``benchmarks/<name>.py`` loaded by path; ``ImportError`` when it or what it imports is missing."""
+    path = BENCHMARKS / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"aicbf_benchmarks_{name}", path)
+    if spec is None or spec.loader is None or not path.exists():
+        raise ImportError(f"{path} not found (the benchmarks folder ships with the repository, not the wheel)")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def _reference(cfg: ScenarioConfig, steps: int, repeats: int) -> dict[str, Any]:
     """The numpy + cvxpy reference (``benchmarks/``), if importable; its agreement with the toolkit."""
-    root = Path(__file__).resolve().parents[1]
-    if str(root) not in sys.path:
-        sys.path.insert(0, str(root))
     try:
-        from benchmarks.numpy_cvxpy_reference import run_reference
+        run_reference = _load("numpy_cvxpy_reference").run_reference
     except ImportError as exc:
         return {"error": f"reference unavailable ({exc}); install the bench extra: pip install -e '.[bench]'"}
     sim = closed_loop.build_simulation(cfg)
@@ -209,8 +181,47 @@ def _reference(cfg: ScenarioConfig, steps: int, repeats: int) -> dict[str, Any]:
     }
 
 
-def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0) -> dict[str, Any]:
-    """Run every measurement (see the module docstring); ``quick`` and ``scale`` shorten the runs."""
+def _function_barrier(cfg: ScenarioConfig) -> Any:
+    """The shipped position barrier ``|p - phat| - margin - r_min`` written as a one-pair function."""
+    from .barriers import FunctionBarrier
+    from .barriers.class_k import make_class_k
+
+    ctl = cfg.controller_config()
+    pos = list(ctl.position_indices)
+    r_min = ctl.r_min
+
+    def h(x: torch.Tensor, zhat: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:
+        d = x[pos] - zhat[pos]
+        return torch.sqrt(d @ d + 1e-12) - margin - r_min
+
+    return FunctionBarrier(h, relative_degree=2, alpha1=make_class_k(ctl.hocbf_class_k, ctl.hocbf_gain))
+
+
+def _stages(cfg: ScenarioConfig, repeats: int, breakdown: bool = False, **parts: Any) -> dict[str, Any]:
+    """Eager and compiled per-step costs of ``cfg``; the compiled one's compile time (cold, in this process)."""
+    out = {"eager": measure(cfg.replace(compile=False), repeats, breakdown, **parts)}
+    before = sum(compiling.compile_seconds().values())
+    compiled_cfg = cfg.replace(compile=True)
+    t0 = time.perf_counter()
+    _run_once(compiled_cfg.replace(T=5 * cfg.dt), **parts)
+    first_run_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    _run_once(compiled_cfg.replace(T=5 * cfg.dt), **parts)
+    second_run_s = time.perf_counter() - t0
+    out["compiled"] = measure(compiled_cfg, repeats, breakdown, **parts)
+    out["compiled"]["compile_s"] = sum(compiling.compile_seconds().values()) - before
+    out["compiled"]["first_short_run_s"] = first_run_s
+    out["compiled"]["second_short_run_s"] = second_run_s
+    failed = {c.name: c.failed for c in compiling._COMPILED.values() if c.failed}
+    if failed:
+        out["compiled"]["fell_back_to_eager"] = failed
+    out["best"] = min(out["eager"]["step_us"], out["compiled"]["step_us"])
+    return out
+
+
+def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0, peer: bool = True) -> dict[str, Any]:
+    """Run every measurement (see the module docstring); ``quick`` and ``scale`` shorten the runs; ``peer``
+    runs the JAX peer when it is installed."""
     if threads is not None:
         torch.set_num_threads(threads)
     started = time.perf_counter()
@@ -220,81 +231,55 @@ def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0) 
     def steps(n: int) -> int:
         return max(2, int(n * s))
 
-    out: dict[str, Any] = {"command": "aicbf bench" + (" --quick" if quick else ""), "machine": machine_info()}
-    base = get_scenario("paper")
+    out: dict[str, Any] = {"command": "aicbf bench" + (" --quick" if quick else ""), "machine": machine_info(),
+                           "scenario": SCENARIO}
+    base = get_scenario(SCENARIO)
     dt = base.dt
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        # 1. one scenario, full step with its breakdown, and the QPs it solved
-        cfg1 = base.replace(T=steps(300) * dt)
-        full = measure(cfg1, repeats, instrument=False)
-        parts = measure(cfg1, repeats, instrument=True)
-        qp_log: list = []
-        _run_once(cfg1, instrument=True, qp_log=qp_log)
-        ctl_cfg = cfg1.controller_config()
+        cfg1 = base.replace(T=steps(400) * dt)
+        out["b1"] = _stages(cfg1, repeats, breakdown=True)
+        log = _QPLog()
+        _run_once(cfg1, timer=log)
         from .control.qp import DEFAULT_SOLVER_OPTIONS
 
+        ctl_cfg = cfg1.controller_config()
         options = {**DEFAULT_SOLVER_OPTIONS["piqp"], **ctl_cfg.solver_options}
-        bare = replay_bare_piqp(qp_log, ctl_cfg.p, options, repeats=max(3, repeats))
-        out["paper_b1"] = {
-            "step_us": full["step_us"],
-            "breakdown_us": {
-                "observer_and_law": parts["observer_and_law_us"],
-                "barrier_rows_and_clf": parts["barrier_rows_and_clf_us"],
-                "qp_build": parts["qp_build_us"],
-                "qp_solve": parts["qp_solve_us"],
-                "rest_metrics_record_rk4": max(
-                    0.0,
-                    parts["step_us"]
-                    - parts["observer_and_law_us"]
-                    - parts["barrier_rows_and_clf_us"]
-                    - parts["qp_build_us"]
-                    - parts["qp_solve_us"],
-                ),
-                "instrumented_step": parts["step_us"],
-            },
-            "qps_replayed": sum(q[0].shape[0] for q in qp_log),
-        }
-        out["bare_piqp_us"] = bare
+        out["bare_piqp_us"] = replay_bare_piqp(log.qps, ctl_cfg.p, options, repeats=max(3, repeats))
         out["bare_piqp_method"] = (
             "piqp.DenseSolver (piqp's Python API): setup(P, c, A, b, G, None, h_u) + solve() per QP on one "
             "reused solver object, matrices prebuilt, toolkit tolerances; median over repeats of the mean per QP"
         )
-        # 2. batch scaling
-        batch: dict[str, Any] = {}
-        for B, n_steps in ((1, 300), (64, 60), (1024, 20)):
-            cfg = base.replace(T=steps(n_steps) * dt, batch=B, batch_jitter=0.3 if B > 1 else 0.0)
-            cfg = cfg.with_overrides({"controller.solver": "auto"})
-            r = measure(cfg, repeats)
-            batch[str(B)] = {"step_us": r["step_us"], "per_scenario_us": r["step_us"] / B,
-                             "solver": "torch_batched" if B >= _auto_threshold() else "piqp"}
-        out["batch_scaling"] = batch
-        # 3. agent scaling
-        agents: dict[str, Any] = {}
-        for N in (1, 4, 16, 64):
-            cfg = get_scenario(f"random-{N}").replace(T=steps(200) * dt)
-            agents[str(N)] = {"step_us": measure(cfg, repeats)["step_us"]}
-        out["agent_scaling"] = agents
-        # 4. the numpy + cvxpy reference
-        out["numpy_cvxpy_reference"] = _reference(base, steps(100), repeats)
-    ref = out["numpy_cvxpy_reference"]
-    step1 = out["paper_b1"]["step_us"]
+        B = 1024
+        cfgb = base.replace(T=steps(20) * dt, batch=B, batch_jitter=0.05).with_overrides({"controller.solver": "auto"})
+        b1024 = _stages(cfgb, repeats)
+        out["b1024"] = {**b1024, "per_scenario_us": b1024["best"] / B, "solver": "torch_batched"}
+        cfgn = get_scenario("random-64", seed=0).replace(T=steps(200) * dt)
+        out["n64"] = _stages(cfgn, repeats)
+        mlp = base.with_overrides({"observer.network": "mlp"}).replace(T=steps(200) * dt)
+        out["mlp"] = _stages(mlp, repeats)
+        fb_cfg = base.replace(T=steps(200) * dt)
+        out["function_barrier"] = _stages(fb_cfg, repeats, barrier=_function_barrier(fb_cfg))
+        out["shipped_same_length"] = _stages(fb_cfg, repeats)
+        out["numpy_cvxpy_reference"] = _reference(get_scenario("paper"), steps(100), repeats)
+    out["jax_peer"] = _peer(quick, repeats) if peer else {"skipped": "--no-peer"}
+    jax = out["jax_peer"]
+    b1 = out["b1"]["best"]
+
+    def over(value: float, key: str) -> float | None:
+        return value / jax[key] if key in jax else None
+
+    shipped = out["shipped_same_length"]["best"]
     ratios = {
-        "p1_step_over_bare_piqp": step1 / bare,
-        "speedup_vs_numpy_cvxpy": (ref["rebuild_step_us"] / step1) if "rebuild_step_us" in ref else None,
-        "speedup_vs_numpy_cvxpy_parametrised": (ref["parametrised_step_us"] / step1)
-        if "parametrised_step_us" in ref else None,
-        "p2_b1024_over_b1": batch["1024"]["per_scenario_us"] / batch["1"]["per_scenario_us"],
-        "p3_n64_over_n4": agents["64"]["step_us"] / agents["4"]["step_us"],
+        "b1_over_jax_scan": over(b1, "b1_scan_us"),
+        "b1024_over_jax_vmap": over(out["b1024"]["per_scenario_us"], "b1024_per_scenario_us"),
+        "n64_over_jax": over(out["n64"]["best"], "n64_b1_us"),
+        "mlp_over_shipped": out["mlp"]["best"] / shipped,
+        "function_barrier_over_shipped": out["function_barrier"]["best"] / shipped,
     }
-    out.update(ratios)
-    per_scenario = batch["1024"]["per_scenario_us"]
-    out["per_scenario_at_b1024"] = {
-        "note": "extra information: the targets' p1 and speedup are defined at B = 1; these use the "
-                "per-scenario step cost of the B = 1024 batched run instead",
-        "step_over_bare_piqp": per_scenario / bare,
-        "speedup_vs_numpy_cvxpy": (ref["rebuild_step_us"] / per_scenario) if "rebuild_step_us" in ref else None,
-    }
+    out["ratios"] = {**ratios, "b1_over_jax_loop": over(b1, "b1_loop_us"),
+                     "b1_over_bare_piqp": b1 / out["bare_piqp_us"],
+                     "eager_over_compiled_b1": out["b1"]["eager"]["step_us"] / out["b1"]["compiled"]["step_us"]}
     out["targets"] = {
         k: {"target": f"{op} {v}", "measured": ratios[k],
             "met": None if ratios[k] is None else (ratios[k] <= v if op == "<=" else ratios[k] >= v)}
@@ -304,38 +289,59 @@ def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0) 
     return out
 
 
-def _auto_threshold() -> int:
-    from .control.qp import AUTO_BATCH_THRESHOLD
-
-    return AUTO_BATCH_THRESHOLD
+def _peer(quick: bool, repeats: int) -> dict[str, Any]:
+    """The JAX peer's timings (:func:`benchmarks.jax_peer.run_peer`), or why they are missing."""
+    try:
+        module = _load("jax_peer")
+    except ImportError as exc:
+        return {"error": f"JAX peer unavailable ({exc}); pip install 'aicbf-torch[peers]'"}
+    if quick:
+        return module.run_peer(1, T=0.5, batch=64, batch_T=0.2)
+    return module.run_peer(repeats, T=10.0, batch=1024, batch_T=2.0)
 
 
 def _format(result: dict[str, Any]) -> str:
-    lines = [f"machine: {result['machine']['cpu_model']}, {result['machine']['cores']} cores, "
-             f"torch threads {result['machine']['torch_threads']}"]
-    b1 = result["paper_b1"]
-    lines.append(f"paper, B=1: {b1['step_us']:.0f} us/step; bare PIQP {result['bare_piqp_us']:.1f} us/QP")
-    lines.append("  breakdown: " + ", ".join(f"{k} {v:.0f}" for k, v in b1["breakdown_us"].items()) + " (us)")
-    lines.append("  batch: " + ", ".join(f"B={k}: {v['per_scenario_us']:.1f} us/scenario ({v['solver']})"
-                                         for k, v in result["batch_scaling"].items()))
-    lines.append("  agents: " + ", ".join(f"N={k}: {v['step_us']:.0f} us" for k, v in result["agent_scaling"].items()))
+    m = result["machine"]
+    lines = [f"machine: {m['cpu_model']}, {m['cores']} cores, torch threads {m['torch_threads']}; {result['scenario']}"]
+
+    def stage(name: str, r: dict[str, Any], unit: float = 1.0) -> str:
+        e, c = r["eager"], r["compiled"]
+        text = (f"{name}: eager {e['step_us'] / unit:.1f} us, compiled {c['step_us'] / unit:.1f} us "
+                f"(compile {c['compile_s']:.1f} s cold, second run {c['second_short_run_s']:.2f} s)")
+        return text + (f" [fell back to eager: {c['fell_back_to_eager']}]" if "fell_back_to_eager" in c else "")
+
+    lines.append(stage("B=1 per step", result["b1"]))
+    for label, key in (("eager", "eager"), ("compiled", "compiled")):
+        parts = result["b1"][key].get("breakdown_us", {})
+        lines.append(f"  {label} breakdown: " + ", ".join(f"{k} {v:.0f}" for k, v in parts.items()) + " (us)")
+    lines.append(f"  bare PIQP {result['bare_piqp_us']:.1f} us/QP")
+    lines.append(stage("B=1024 per scenario-step", result["b1024"], unit=1024))
+    lines.append(stage("N=64, B=1 per step", result["n64"]))
+    lines.append(stage("MLP observer per step", result["mlp"]))
+    lines.append(stage("FunctionBarrier per step", result["function_barrier"]))
+    lines.append(stage("shipped (same length) per step", result["shipped_same_length"]))
+    jax = result["jax_peer"]
+    if "b1_scan_us" in jax:
+        lines.append(f"JAX peer: scan {jax['b1_scan_us']:.1f} us/step (compile {jax['b1_scan_compile_s']:.1f} s), "
+                     f"jitted step in a loop {jax['b1_loop_us']:.1f}, B={jax['b1024_batch']} "
+                     f"{jax['b1024_per_scenario_us']:.2f} us/scenario-step, N=64 {jax['n64_b1_us']:.1f} us; "
+                     f"agreement |x_jax - x_torch| <= {jax['agreement_x_max_abs']:.2g}")
+    else:
+        lines.append(f"JAX peer: {jax.get('error') or jax.get('skipped')}")
     ref = result["numpy_cvxpy_reference"]
     if "rebuild_step_us" in ref:
-        lines.append(f"  numpy+cvxpy: {ref['rebuild_step_us']:.0f} us/step (rebuilt), "
+        lines.append(f"numpy+cvxpy: {ref['rebuild_step_us']:.0f} us/step (rebuilt), "
                      f"{ref['parametrised_step_us']:.0f} us/step (parametrised)")
     for k, t in result["targets"].items():
         measured = "n/a" if t["measured"] is None else f"{t['measured']:.3g}"
-        lines.append(f"{k}: {measured} (target {t['target']}, {'met' if t['met'] else 'not met'})")
-    extra = result["per_scenario_at_b1024"]
-    speedup = extra["speedup_vs_numpy_cvxpy"]
-    lines.append(f"per scenario at B=1024 (not the targets' definition): {extra['step_over_bare_piqp']:.3g} x bare "
-                 f"PIQP, " + ("n/a" if speedup is None else f"{speedup:.3g} x faster than numpy+cvxpy"))
+        status = "n/a" if t["met"] is None else ("met" if t["met"] else "not met")
+        lines.append(f"{k}: {measured} (target {t['target']}, {status})")
     lines.append(f"bench took {result['bench_wall_s']:.0f} s")
     return "\n".join(lines)
 
 
 def _bench_main(args: argparse.Namespace) -> int:
-    result = run_bench(quick=args.quick, threads=args.threads, scale=args.scale)
+    result = run_bench(quick=args.quick, threads=args.threads, scale=args.scale, peer=not args.no_peer)
     text = json.dumps(result, indent=2)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -348,11 +354,13 @@ def _bench_main(args: argparse.Namespace) -> int:
 
 def add_bench_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``aicbf bench [--out FILE.json] [--quick]`` to the CLI's subparsers."""
-    parser = subparsers.add_parser("bench", help="benchmark the closed loop (issue 7's ratios) and write JSON")
+    parser = subparsers.add_parser("bench", help="per-step cost of the closed loop, eager and compiled, against "
+                                   "the JAX peer; writes JSON")
     parser.add_argument("--out", default=None, help="write the JSON result here")
     parser.add_argument("--quick", action="store_true", help="short runs, one repeat (a smoke test, not figures)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--scale", type=float, default=1.0, help="multiply every run's step count")
+    parser.add_argument("--no-peer", action="store_true", help="skip the JAX peer")
     parser.set_defaults(func=_bench_main)
     return parser
 

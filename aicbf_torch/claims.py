@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 
+from .exceptions import ConfigError
 from .scenarios import get_scenario
 from .sim.closed_loop import SimulationResult, simulate
 
@@ -297,11 +298,33 @@ def markdown_table(rows: list[dict]) -> str:
 START, END = "<!-- claims:start -->", "<!-- claims:end -->"
 
 
-def update_document(path: str | Path, table: str, start: str = START, end: str = END) -> None:
-    """Replace the text between the markers ``start`` and ``end`` of ``path`` by ``table``."""
+def check_document(path: str | Path, start: str = START, end: str = END) -> str:
+    """The text of the markdown file ``path``, checked to hold the markers ``start`` ... ``end``.
+
+    Raises:
+        ConfigError: the file cannot be read, is not UTF-8, or lacks the markers (the message shows them).
+    """
     path = Path(path)
-    text = path.read_text()
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read {path}: {exc.strerror or exc}; check the path") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path} is not UTF-8 text; give a markdown file") from exc
     pattern = re.compile(re.escape(start) + ".*?" + re.escape(end), re.S)
     if not pattern.search(text):
-        raise ValueError(f"{path} has no {start} ... {end} markers")
-    path.write_text(pattern.sub(lambda _: f"{start}\n{table}{end}", text))
+        raise ConfigError(f"{path} has no {start} ... {end} markers; add the two lines {start} and {end} where the "
+                          "table goes")
+    return text
+
+
+def update_document(path: str | Path, table: str, start: str = START, end: str = END) -> None:
+    """Replace the text between the markers ``start`` and ``end`` of ``path`` by ``table``.
+
+    Raises:
+        ConfigError: see :func:`check_document`.
+    """
+    path = Path(path)
+    text = check_document(path, start, end)
+    pattern = re.compile(re.escape(start) + ".*?" + re.escape(end), re.S)
+    path.write_text(pattern.sub(lambda _: f"{start}\n{table}{end}", text), encoding="utf-8")

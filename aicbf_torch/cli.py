@@ -4,13 +4,28 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import sys
 import warnings
 from pathlib import Path
 
-from .exceptions import AicbfError
+from .exceptions import AicbfError, ConfigError
+from .outputs import Owner, check_output_file, output_path, prepare_output_dir
 from .scenarios import SCENARIOS, get_scenario, parse_value
 from .scenarios.config import MODES, ScenarioConfig
+
+
+def report_error(problem: BaseException | str) -> int:
+    """Print ``aicbf: error: <problem>`` as one line on stderr (argparse's style) and return the exit code 2."""
+    text = " ".join(str(problem).split())
+    print(f"aicbf: error: {text}", file=sys.stderr)
+    return 2
+
+
+def _os_problem(exc: OSError) -> str:
+    where = f" ({exc.filename})" if exc.filename else ""
+    return f"{exc.strerror or exc}{where}; check the path, its permissions and the free space"
 
 
 def _default_out(scenario: str, mode: str | None = None) -> Path:
@@ -23,14 +38,14 @@ def _parse_sets(items: list[str]) -> dict[str, object]:
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise AicbfError(f"--set expects key=value (e.g. --set law.alpha=2.0), got {item!r}")
+            raise ConfigError(f"--set expects key=value (e.g. --set law.alpha=2.0), got {item!r}")
         overrides[key.strip()] = parse_value(value.strip())
     return overrides
 
 
 def _config(args: argparse.Namespace) -> ScenarioConfig:
     overrides = _parse_sets(args.set or [])
-    for flag in ("T", "dt", "seed", "mode", "batch"):
+    for flag in ("T", "dt", "seed", "mode", "batch", "record_every", "compile"):
         value = getattr(args, flag, None)
         if value is not None:
             overrides[flag] = value
@@ -42,13 +57,19 @@ def _add_scenario(p: argparse.ArgumentParser) -> None:
     p.add_argument("--T", type=float, help="duration [s]")
     p.add_argument("--dt", type=float, help="control step [s]")
     p.add_argument("--seed", type=int, help="seed of the random scenario families' geometry and the batch jitter")
+    p.add_argument("--record-every", type=int, metavar="K", help="record every K-th step (less memory for long runs)")
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                   help="run the step's torch parts through torch.compile (the scenario's setting by default, off "
+                        "in the shipped ones): the same trajectories to round-off, faster per step, a one-off "
+                        "compile of seconds per structure and process, cached on disk for later processes")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a setting by dotted key, e.g. --set law.alpha=2 --set controller.r_min=0.4")
 
 
 def _add_common(p: argparse.ArgumentParser, default_out: str) -> None:
     _add_scenario(p)
-    p.add_argument("--out", type=Path, help=f"output folder (default {default_out})")
+    p.add_argument("--out", help=f"output folder (default {default_out}); it must be empty or new unless --overwrite")
+    p.add_argument("--overwrite", action="store_true", help="replace the contents of a non-empty output folder")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-tensorboard", action="store_true", help="skip the TensorBoard events")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -62,6 +83,19 @@ def cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_compile(cfg: ScenarioConfig) -> None:
+    if not cfg.compile:
+        return
+    from .compiling import compile_failures, compile_seconds
+
+    spent = compile_seconds()
+    print(f"compiled the step in {sum(spent.values()):.1f} s ("
+          + ", ".join(f"{name} {sec:.1f} s" for name, sec in spent.items()) + "); a second run of this structure "
+          "in the process compiles nothing")
+    for name, why in compile_failures().items():
+        print(f"torch.compile failed on {name}, which ran eagerly: {why}")
+
+
 def _print_summary(summary: dict) -> None:
     keys = ("scenario", "mode", "goal_error", "reached_goal", "min_true_distance", "collisions", "min_true_h",
             "min_est_h", "margin_validity", "qp_failures", "cbf_relaxed_steps", "wall_time_s")
@@ -70,9 +104,12 @@ def _print_summary(summary: dict) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from .experiment import run_experiment
+    from .resources import check_resources
 
     cfg = _config(args)
-    out = args.out or _default_out(args.scenario, cfg.mode)
+    check_resources(cfg)
+    out = prepare_output_dir(_default_out(args.scenario, cfg.mode) if args.out is None else args.out,
+                             overwrite=args.overwrite)
     bank = None
     if args.observer_checkpoint is not None:
         from .checkpoints import warm_start_bank
@@ -81,6 +118,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     result = run_experiment(cfg, out, bank=bank, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
                             progress=not args.quiet)
     _print_summary(result.summary)
+    _print_compile(cfg)
     print(f"wrote {out}/summary.json" + ("" if args.no_figures else ", figures") +
           ("" if args.no_tensorboard else f", TensorBoard events in {out}/tb"))
     return 0
@@ -88,11 +126,15 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from .experiment import compare_modes
+    from .resources import check_resources
 
     cfg = _config(args)
-    out = args.out or _default_out(args.scenario, "compare")
+    check_resources(cfg)
+    out = prepare_output_dir(_default_out(args.scenario, "compare") if args.out is None else args.out,
+                             overwrite=args.overwrite)
     results = compare_modes(cfg, out, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
                             progress=not args.quiet)
+    _print_compile(cfg)
     for mode, result in results.items():
         s = result.summary
         print(f"{mode:6s} collisions={s['collisions']} min_true_distance={s['min_true_distance']:.3f} "
@@ -103,9 +145,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_train_observer(args: argparse.Namespace) -> int:
     from .checkpoints import train_observer
+    from .resources import check_resources
 
     cfg = _config(args)
-    summary = train_observer(cfg, args.out, progress=not args.quiet)
+    check_resources(cfg)
+    out = check_output_file(args.out, "--out")
+    summary = train_observer(cfg, out, progress=not args.quiet)
 
     print(f"saved the trained observers of {cfg.name} to {args.out} "
           f"(final |z - zhat| per agent: {[round(e, 4) for e in summary['final_est_error']]})")
@@ -113,9 +158,13 @@ def cmd_train_observer(args: argparse.Namespace) -> int:
 
 
 def cmd_claims(args: argparse.Namespace) -> int:
-    from .claims import evaluate, markdown_table, run_all, update_document
+    from .claims import check_document, evaluate, markdown_table, run_all, update_document
     from .experiment import write_json
 
+    if args.update is not None:
+        check_document(args.update)
+    if args.json is not None:
+        check_output_file(args.json, "--json")
     rows = evaluate(run_all())
     table = markdown_table(rows)
     print(table)
@@ -132,8 +181,12 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
 
     seeds = parse_seeds(args.seeds)
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-    out = args.out or Path("runs") / "montecarlo" / args.family.replace("/", "_")
     overrides = _parse_sets(args.set or [])
+    _montecarlo_preflight(args, seeds, modes, overrides)
+    default = Path("runs") / "montecarlo" / args.family.replace("/", "_")
+    out = output_path(default if args.out is None else args.out)
+    _check_unlocked(out)
+    out = prepare_output_dir(out, overwrite=args.overwrite, owner=_montecarlo_owner(args.family, args.T, overrides))
     total = len(seeds) * len(modes)
     done = [0]
 
@@ -152,7 +205,7 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
         from .claims import update_document
         from .montecarlo import markdown
 
-        start, end = f"<!-- montecarlo:{args.family}:start -->", f"<!-- montecarlo:{args.family}:end -->"
+        start, end = _montecarlo_markers(args.family)
         update_document(args.update, markdown(doc, args.family, command), start=start, end=end)
         print(f"updated the {args.family} table of {args.update}")
     for mode, a in doc["modes"].items():
@@ -163,6 +216,82 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
               f"median_time_to_goal={'-' if t_goal is None else f'{t_goal:.3g} s'}")
     print(f"wrote {out}/results.jsonl, montecarlo.json, montecarlo.md, montecarlo.png")
     return 0
+
+
+def _montecarlo_markers(family: str) -> tuple[str, str]:
+    return f"<!-- montecarlo:{family}:start -->", f"<!-- montecarlo:{family}:end -->"
+
+
+MONTECARLO_FILES = frozenset({"results.jsonl", "montecarlo.json", "montecarlo.md", "montecarlo.png"})
+"""The outputs a Monte Carlo folder holds (besides hidden lock and temporary files)."""
+
+
+def _montecarlo_preflight(args: argparse.Namespace, seeds: list[int], modes: list[str],
+                          overrides: dict[str, object]) -> None:
+    """Refuse bad settings, a device or a batch that cannot run, and a --update file without markers, up front."""
+    from .montecarlo.runner import MONTECARLO_DEFAULTS, RESERVED
+    from .resources import check_resources
+    from .scenarios import family_of
+
+    if family_of(args.family) is None:
+        raise ConfigError(f"{args.family!r} is not a seeded family; use random, random-N, maneuver or maneuver-N "
+                          "(each also /full-output)")
+    reserved = sorted(set(overrides) & set(RESERVED))
+    if reserved:
+        raise ConfigError(f"setting(s) {reserved} are set by the Monte Carlo itself; use --seeds, --modes and --T")
+    unknown = [m for m in modes if m not in MODES]
+    if unknown or not modes:
+        raise ConfigError(f"--modes {args.modes!r}: unknown mode(s) {unknown} or none given; valid modes: "
+                          f"{', '.join(MODES)}")
+    if args.workers is None or isinstance(args.workers, bool) or args.workers < 1:
+        raise ConfigError(f"--workers must be a positive integer, got {args.workers!r}")
+    if args.chunk is not None and args.chunk < 1:
+        raise ConfigError(f"--chunk must be a positive integer, got {args.chunk!r}")
+    settings = {**MONTECARLO_DEFAULTS, **overrides}
+    cfg = get_scenario(args.family, seed=seeds[0], mode=modes[0], T=args.T, record_every=5, **settings)
+    size = args.chunk or max(1, min(250, -(-len(seeds) // args.workers)))
+    parallel = min(args.workers, len(modes) * -(-len(seeds) // size))
+    check_resources(cfg.replace(batch=min(size, len(seeds)) * parallel), what="the Monte Carlo's concurrent batches",
+                    fix="run fewer seeds per batch (--chunk N) or fewer --workers, or a shorter --T")
+    if args.update is not None:
+        from .claims import check_document
+
+        check_document(args.update, *_montecarlo_markers(args.family))
+
+
+def _montecarlo_owner(family: str, T: float, overrides: dict[str, object]) -> Owner:
+    """The :data:`~aicbf_torch.outputs.Owner` of a Monte Carlo folder: rows of the same family, ``T`` and
+    settings may be resumed; anything else is another run's."""
+    from .montecarlo.runner import MONTECARLO_DEFAULTS, run_id
+    from .sweeps.results import RESULTS_NAME, read_rows
+
+    digest = run_id(family, T, {**MONTECARLO_DEFAULTS, **overrides}, "mode", 0).rsplit("/", 1)[-1]
+
+    def owner(folder: Path) -> str | None:
+        names = sorted(e.name for e in folder.iterdir())
+        foreign = [n for n in names if n not in MONTECARLO_FILES and not n.startswith(".")]  # locks, temporary files
+        if foreign:
+            return f"files that are not a Monte Carlo's ({', '.join(foreign[:5])})"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rows = read_rows(folder / RESULTS_NAME) if (folder / RESULTS_NAME).is_file() else []
+        other = [r for r in rows if r.get("family") != family or str(r.get("run_id", "")).rsplit("/", 1)[-1] != digest]
+        if not other:
+            return None
+        r = other[0]
+        if "family" not in r:
+            return f"rows of the sweep {r.get('sweep')!r} in {RESULTS_NAME}"
+        return (f"the Monte Carlo rows of another run (family {r.get('family')!r}, T {r.get('T')!r}, settings "
+                f"{r.get('settings')!r}); only the same family, --T and --set resume there")
+
+    return owner
+
+
+def _check_unlocked(folder: Path) -> None:
+    """Refuse a folder whose result store another process is writing (its ``.results.lock`` is held)."""
+    from .sweeps.cli import check_unlocked
+
+    check_unlocked(folder)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -182,8 +311,9 @@ def build_parser() -> argparse.ArgumentParser:
     compare.set_defaults(func=cmd_compare)
 
     claims = sub.add_parser("claims", help="measure the paper's claims on the shipped scenarios (table)")
-    claims.add_argument("--update", type=Path, help="rewrite the claims table of this markdown file")
-    claims.add_argument("--json", type=Path, help="also write the rows as JSON")
+    claims.add_argument("--update", type=Path, help="rewrite the claims table of this markdown file (between "
+                        "<!-- claims:start --> and <!-- claims:end -->)")
+    claims.add_argument("--json", help="also write the rows as JSON")
     claims.set_defaults(func=cmd_claims)
 
     mc = sub.add_parser("montecarlo", help="seeded scenarios of a family in every mode, against the oracle")
@@ -192,7 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="A:B (A to B-1), A-B (A to B inclusive) or a comma list (default 0:100)")
     mc.add_argument("--modes", default=",".join(MODES), help=f"comma list (default {','.join(MODES)})")
     mc.add_argument("--T", type=float, default=15.0, help="duration of every run [s] (default 15)")
-    mc.add_argument("--out", type=Path, help="output folder (default runs/montecarlo/<family>)")
+    mc.add_argument("--out", help="output folder (default runs/montecarlo/<family>); a folder of the same family, "
+                    "--T and --set resumes, another run's is refused unless --overwrite")
+    mc.add_argument("--overwrite", action="store_true", help="replace the contents of a non-empty output folder")
     mc.add_argument("--set", action="append", metavar="KEY=VALUE", help="a setting for every scenario")
     mc.add_argument("--workers", type=int, default=1, help="processes (local) or Ray tasks (default 1)")
     mc.add_argument("--backend", choices=("local", "ray"), default="local")
@@ -210,20 +342,40 @@ def build_parser() -> argparse.ArgumentParser:
 
     train = sub.add_parser("train-observer", help="run a scenario and save its trained observers")
     _add_scenario(train)
-    train.add_argument("--out", type=Path, required=True, help="checkpoint file (.safetensors)")
+    train.add_argument("--out", required=True, help="checkpoint file (.safetensors)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.set_defaults(func=cmd_train_observer)
     return parser
 
 
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null so the interpreter's final flush cannot fail on a closed pipe."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit code (2 with one ``aicbf: error:`` line for bad input).
+
+    A closed stdout (``aicbf list | head``) ends the command quietly with ``128 + SIGPIPE``, as Unix tools do.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        _quiet_stdout()
+        return 128 + int(getattr(signal, "SIGPIPE", 13))
     except AicbfError as exc:
-        print(f"aicbf: error: {exc}", file=sys.stderr)
-        return 2
+        return report_error(exc)
+    except OSError as exc:
+        return report_error(_os_problem(exc))
 
 
 if __name__ == "__main__":

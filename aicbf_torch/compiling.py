@@ -132,6 +132,11 @@ def compiled(module: nn.Module) -> Callable[..., object]:
     return call
 
 
+def compile_failures() -> dict[str, str]:
+    """Why compiling failed, by class name, for every compiled forward that fell back to eager."""
+    return {step.name: step.failed for step in _COMPILED.values() if step.failed}
+
+
 def compile_seconds() -> dict[str, float]:
     """Compile wall time of every compiled forward built in this process so far, by class name (summed)."""
     out: dict[str, float] = {}
@@ -141,4 +146,4 @@ def compile_seconds() -> dict[str, float]:
     return out
 
 
-__all__ = ["CompiledForward", "compile_seconds", "compiled", "structure_key"]
+__all__ = ["CompiledForward", "compile_failures", "compile_seconds", "compiled", "structure_key"]

@@ -52,3 +52,20 @@ class CheckpointError(AicbfError, ValueError):
 
 class SweepError(ConfigError):
     """A sweep file holds an unknown key or an invalid value."""
+
+
+class Interrupted(SystemExit):
+    """SIGTERM or SIGINT stopped a long run (a sweep, a Monte Carlo); the work finished before is kept.
+
+    Like ``KeyboardInterrupt`` it is no ``Exception``, so ``except Exception`` does not swallow it;
+    left uncaught it ends the program with the exit code ``128 + signum`` (143 for SIGTERM) and
+    no traceback. ``rows`` holds the results finished before the signal, when the raiser has them.
+    """
+
+    def __init__(self, signum: int, rows: list | None = None) -> None:
+        super().__init__(128 + int(signum))
+        self.signum = int(signum)
+        self.rows = list(rows or [])
+
+    def __str__(self) -> str:
+        return f"stopped by signal {self.signum}; the finished work is kept — run the same command again to resume"

@@ -36,11 +36,28 @@ from ..exceptions import CheckpointError, ConfigError
 from ..observers.approximators import Approximator, StackedModule, build_approximator
 from ..observers.bank import ObserverBank
 from ..observers.config import LawConfig
-from .format import FORMAT_VERSION, atomic_write, decode_section, encode, json_safe, read_container, seal
+from .format import (
+    FORMAT_VERSION,
+    atomic_write,
+    available_memory_bytes,
+    decode_section,
+    encode,
+    format_bytes,
+    json_safe,
+    read_container,
+    seal,
+)
 
 SECTIONS = ("architecture", "dims", "system", "law", "provenance")
 # Architecture entries that only set the initial values, which the checkpoint's tensors replace.
 _INIT_ONLY = ("seed",)
+# For the named networks: architecture entry -> (stored tensor, dimension) that must equal it.
+_SIZED_BY = {
+    "linear_in_w": {"width": ("approximator.V", 0)},
+    "mlp": {"width": ("approximator.weights.0", 2)},
+}
+# Copies of the bank's tensors alive at once while load_observer builds it (built, broadcast clone).
+_LOAD_COPIES = 2
 
 
 @dataclass
@@ -277,6 +294,10 @@ def _info(path: str, tensors: dict[str, torch.Tensor], metadata: dict[str, str])
     if problems:
         raise CheckpointError(f"{bad} has inconsistent metadata and tensors (wrong shapes): " + "; ".join(problems)
                               + "; re-create the checkpoint with save_observer")
+    not_float = [key for key in expected if not tensors[key].is_floating_point()]
+    if not_float:
+        raise CheckpointError(f"{bad}: tensor(s) {not_float} are not floating point; re-create the checkpoint "
+                              "with save_observer")
     law = sec["law"]
     if law is not None and not isinstance(law, dict):
         raise CheckpointError(f"{bad}: its 'law' metadata must be an object or null, got {law!r}")
@@ -332,6 +353,81 @@ def _user_module_problems(arch: dict, module: nn.Module) -> list[str]:
     return problems
 
 
+def _check_architecture_sizes(tensors: dict[str, torch.Tensor], info: CheckpointInfo) -> None:
+    """Refuse architecture entries that would build a network unlike the stored tensors, before building it.
+
+    A size in the metadata (``width``, ``depth``, ...) that no stored tensor reflects would allocate
+    that size before the shape checks of :func:`_copy_into` could refuse it; e.g. a header edited
+    to ``width = 1e9`` would take tens of GB. Every number in the architecture (except the seed)
+    must be at most the largest stored dimension (or the tensor count), and for the named networks
+    ``width`` must equal the stored layer size and ``depth`` the stored layer count.
+    """
+    arch = info.architecture
+    bad = f"checkpoint {info.path!r}"
+    fix = "the metadata was edited or damaged — re-create the checkpoint with save_observer"
+    largest = max((max(t.shape, default=1) for t in tensors.values()), default=0)
+    bound = max(largest, len(tensors))
+    for key, value in arch.items():
+        if key in _INIT_ONLY or isinstance(value, bool) or not isinstance(value, (int, float)):
+            continue
+        if not math.isfinite(value) or abs(value) > bound:
+            raise CheckpointError(
+                f"{bad}: architecture.{key} = {value!r} does not fit the stored tensors (their largest dimension "
+                f"is {largest}, there are {len(tensors)} of them); {fix}"
+            )
+    for key, (tensor, dim) in _SIZED_BY.get(arch.get("network"), {}).items():
+        value = arch.get(key)
+        t = tensors.get(tensor)
+        if value is None or t is None or t.dim() <= dim:
+            continue
+        if value != t.shape[dim]:
+            want = tuple(t.shape[:dim]) + (value,) + tuple(t.shape[dim + 1:])
+            raise CheckpointError(
+                f"{bad}: architecture.{key} = {value!r} does not fit tensor {tensor!r}: checkpoint shape "
+                f"{tuple(t.shape)}, module shape {want}; {fix}"
+            )
+    if arch.get("network") == "mlp" and "depth" in arch:
+        layers = sum(1 for name in tensors if name.startswith("approximator.weights."))
+        if arch["depth"] != layers - 1:
+            raise CheckpointError(
+                f"{bad}: architecture.depth = {arch['depth']!r} but the file stores {layers} weight layers "
+                f"(depth {layers - 1}); {fix}"
+            )
+
+
+def estimate_bank_bytes(tensors: dict[str, torch.Tensor], info: CheckpointInfo, batch: int, n_agents: int,
+                        dtype: torch.dtype | None = None) -> int:
+    """Bytes of memory :func:`load_observer` needs to build a bank of ``batch x n_agents`` from ``tensors``.
+
+    Per-agent tensors (``zhat`` and approximator tensors with leading ``(B, N)`` dims) scale with
+    ``batch * n_agents``; the others are shared. Counts every copy alive at once while loading.
+    """
+    per_agent_scale = (batch * n_agents) / (info.batch * info.n_agents)
+    total = 0.0
+    for name, t in tensors.items():
+        itemsize = (dtype or t.dtype).itemsize if t.is_floating_point() else t.element_size()
+        scaled = name == "zhat" or (name.startswith("approximator.") and t.dim() >= 2
+                                    and tuple(t.shape[:2]) == (info.batch, info.n_agents))
+        total += t.numel() * itemsize * (per_agent_scale if scaled else 1)
+    copies = _LOAD_COPIES + (1 if dtype is not None and dtype != tensors["zhat"].dtype else 0)
+    return int(math.ceil(total * copies))
+
+
+def _check_memory(tensors: dict[str, torch.Tensor], info: CheckpointInfo, batch: int, n_agents: int,
+                  dtype: torch.dtype | None) -> None:
+    need = estimate_bank_bytes(tensors, info, batch, n_agents, dtype)
+    available = available_memory_bytes()
+    if available is None or need <= available:
+        return
+    per_scenario = max(1, estimate_bank_bytes(tensors, info, 1, n_agents, dtype))
+    fits = max(0, available // per_scenario)
+    raise ConfigError(
+        f"load_observer({info.path!r}, batch={batch}, n_agents={n_agents}) needs about {format_bytes(need)} of "
+        f"memory for the observer bank but only {format_bytes(available)} is available; use a smaller batch "
+        f"(about {fits} scenarios fit) or fewer agents, or free memory"
+    )
+
+
 def _build_bank(tensors: dict[str, torch.Tensor], info: CheckpointInfo, module: nn.Module | None,
                 batch: int, n_agents: int) -> ObserverBank:
     arch = info.architecture
@@ -359,7 +455,7 @@ def _build_bank(tensors: dict[str, torch.Tensor], info: CheckpointInfo, module: 
         options = {k: v for k, v in arch.items() if k != "network"}
         try:
             approximator = build_approximator(network, batch, n_agents, n, **options)
-        except (ConfigError, ValueError, TypeError) as exc:
+        except Exception as exc:  # noqa: BLE001 - metadata from a file: any failure means it cannot be rebuilt
             raise CheckpointError(
                 f"checkpoint {info.path!r}: its architecture {arch!r} cannot be rebuilt ({exc}); it was written "
                 "by an incompatible aicbf-torch version — upgrade, or re-create the checkpoint"
@@ -368,7 +464,7 @@ def _build_bank(tensors: dict[str, torch.Tensor], info: CheckpointInfo, module: 
     try:
         return ObserverBank(system["A"], system["C"], approximator, H=system["H"],
                             reference=str(info.system.get("reference", "origin")))
-    except ValueError as exc:
+    except (ValueError, TypeError, ArithmeticError, RuntimeError) as exc:
         raise CheckpointError(f"checkpoint {info.path!r}: its A, C, H do not make a valid observer ({exc})") from None
 
 
@@ -428,13 +524,16 @@ def load_observer(
     B = info.batch if batch is None else batch
     N = info.n_agents if n_agents is None else n_agents
     for name, value, stored in (("batch", B, info.batch), ("n_agents", N, info.n_agents)):
-        if int(value) != value or value < 1:
+        if (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
+                or int(value) != value or value < 1):
             raise ConfigError(f"{name} must be a positive integer, got {value!r}")
         if value != stored and stored != 1:
             raise CheckpointError(
                 f"checkpoint {info.path!r} has {name} = {stored}; it broadcasts only from 1 — load it with "
                 f"{name}={stored}, or save a single scenario/agent with save_observer(..., scenario=0, agents=[i])"
             )
+    _check_architecture_sizes(tensors, info)
+    _check_memory(tensors, info, int(B), int(N), dtype)
     bank = _build_bank(tensors, info, module, int(B), int(N))
     _copy_into(bank, tensors, info)
     stored_dtype = tensors["zhat"].dtype
@@ -498,6 +597,7 @@ def load_into(bank: ObserverBank, path: str | os.PathLike) -> CheckpointInfo:
     if not isinstance(bank, ObserverBank):
         raise ConfigError(f"load_into needs an ObserverBank, got {type(bank).__name__}")
     tensors, info = read_checkpoint(path)
+    _check_architecture_sizes(tensors, info)
     problems = architecture_mismatches(info, bank)
     if problems:
         raise CheckpointError(
@@ -513,6 +613,7 @@ __all__ = [
     "CheckpointInfo",
     "architecture_mismatches",
     "default_provenance",
+    "estimate_bank_bytes",
     "git_commit",
     "law_to_dict",
     "load_into",

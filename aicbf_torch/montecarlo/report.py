@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from collections import defaultdict
 from pathlib import Path
 
@@ -30,19 +31,24 @@ def _beyond_oracle(rows: list[dict], oracle_safe: set[int]) -> dict:
         if r["metrics"]["collisions"] and r["seed"] in oracle_safe:
             for cause in r["metrics"]["collision_causes"]:
                 cases.append(dict(seed=r["seed"], **cause))
-    pos = sorted(c["position_error"] for c in cases)
-    vel = sorted(c["velocity_error"] for c in cases)
-    covered = sum(1 for c in cases if c["margin"] >= c["position_error"] and "velocity_bound" not in c)
+    pos = sorted(c["position_error"] for c in cases if c["position_error"] is not None)
+    vel = sorted(c["velocity_error"] for c in cases if c["velocity_error"] is not None)
+    covered = sum(1 for c in cases if "velocity_bound" not in c and _le(c["position_error"], c["margin"]))
     return {
         "scenarios": len({c["seed"] for c in cases}),
         "collisions": len(cases),
         "median_position_error_at_collision": pos[len(pos) // 2] if pos else None,
         "median_velocity_error_at_collision": vel[len(vel) // 2] if vel else None,
         "margin_covered_position_error": covered,
-        "bounds_held": sum(1 for c in cases if "velocity_bound" in c and c["velocity_error"] <= c["velocity_bound"]
-                           and c["acceleration_error"] <= c["acceleration_bound"]),
+        "bounds_held": sum(1 for c in cases if "velocity_bound" in c and _le(c["velocity_error"], c["velocity_bound"])
+                           and _le(c["acceleration_error"], c["acceleration_bound"])),
         "cases": cases,
     }
+
+
+def _le(a: float | None, b: float | None) -> bool:
+    """``a <= b``; False when either is unknown (a non-finite value stored as null)."""
+    return a is not None and b is not None and a <= b
 
 
 def _fmt(v: object, digits: int = 3) -> str:
@@ -116,9 +122,12 @@ def plot(doc: dict, path: Path, title: str) -> Path:
     n = max(a["scenarios"] for a in doc["modes"].values())
     fig.suptitle(f"{title} ({n} scenarios per mode, 95% Wilson intervals)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
-    return path
+    from ..atomic import atomic_write_bytes
+
+    return atomic_write_bytes(path, buffer.getvalue())
 
 
 def write_reports(rows: list[dict], modes: list[str], out_dir: str | Path, title: str, command: str) -> dict:

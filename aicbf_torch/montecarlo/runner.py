@@ -6,24 +6,30 @@ chunks; chunks run in this process, in spawned local processes (``workers > 1``)
 Each finished (seed, mode) is one line of ``results.jsonl``, written durably through the sweeps'
 :class:`~aicbf_torch.sweeps.results.ResultStore` (one writer at a time, a line cut off by a kill
 repaired); a rerun into the same folder with the same family, ``T`` and settings skips the lines
-already there.
+already there. SIGTERM or SIGINT stops the run cleanly: workers (local processes or Ray tasks)
+are stopped, the reports of the finished rows are written and
+:class:`~aicbf_torch.exceptions.Interrupted` ends the program with exit code ``128 + signal``.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import multiprocessing
+import os
 import time
-from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..exceptions import ConfigError
+from ..exceptions import AicbfError, ConfigError, Interrupted
 from ..jsonsafe import dumps
-from ..sweeps.results import ResultStore, latest_rows, read_rows
+from ..sweeps.results import ResultStore, latest_rows, read_rows, row_problem
 
 BACKENDS = ("local", "ray")
 ROW_KEYS = (
@@ -69,8 +75,6 @@ def parse_seeds(text: str) -> list[int]:
 
 def run_chunk(chunk: Chunk) -> list[dict]:
     """Run one chunk (in any process) and return its result rows."""
-    import warnings
-
     import torch
 
     from ..scenarios import get_scenario
@@ -119,10 +123,71 @@ def _chunks(family: str, seeds: Sequence[int], modes: Sequence[str], T: float, o
     return out
 
 
+_NUMBER = (int, float)
+_METRIC_TYPES: dict[str, tuple[type, ...]] = {
+    "collisions": (list,),
+    "collision_causes": (list,),
+    "reached_goal": (bool,),
+    "time_to_goal": (*_NUMBER, type(None)),
+    "bound_validity": (*_NUMBER, type(None)),
+    "min_true_distance": (*_NUMBER, type(None)),
+    "own_barrier_negative_steps": (int,),
+    "qp_failures": (int,),
+    "cbf_relaxed_steps": (int,),
+    "goal_blocked_by": (list,),
+}
+"""The metrics the Monte Carlo reports read, with their types."""
+
+
+def montecarlo_row_problem(row: Any) -> str | None:
+    """Why ``row`` is not a usable Monte Carlo row, or None (see :func:`~aicbf_torch.sweeps.results.row_problem`).
+
+    Besides the common checks it needs ``seed`` (integer), ``mode`` (string) and ``metrics`` (an
+    object holding every metric the reports read, with its type).
+    """
+    problem = row_problem(row)
+    if problem is not None:
+        return problem
+    for key, kind in (("seed", "an integer"), ("mode", "a string"), ("metrics", "an object")):
+        if row.get(key) is None:
+            return f"it has no {key} ({kind})"
+    metrics: Mapping[str, Any] = row["metrics"]
+    for key, types in _METRIC_TYPES.items():
+        if key not in metrics:
+            return f"its metrics lack {key!r}"
+        value = metrics[key]
+        if (isinstance(value, bool) and bool not in types) or not isinstance(value, types):
+            return f"its metric {key!r} is {json.dumps(value, default=str)[:40]}, of the wrong type"
+    for number, cause in enumerate(metrics["collision_causes"]):
+        problem = _cause_problem(cause)
+        if problem is not None:
+            return f"its collision cause {number} {problem}"
+    return None
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _cause_problem(cause: Any) -> str | None:
+    """Why one entry of ``metrics.collision_causes`` cannot be summarised, or None."""
+    if not isinstance(cause, dict):
+        return "is not an object"
+    if "seed" in cause:
+        return "holds a 'seed' entry"
+    needed = ["position_error", "velocity_error", "margin"]
+    if "velocity_bound" in cause:
+        needed += ["velocity_bound", "acceleration_error", "acceleration_bound"]
+    for key in needed:
+        if key not in cause or not (cause[key] is None or _is_real(cause[key])):
+            return f"lacks the number {key!r}"
+    return None
+
+
 def read_results(path: Path) -> list[dict]:
-    """The Monte Carlo rows of ``results.jsonl`` (:func:`~aicbf_torch.sweeps.results.read_rows`: broken lines
-    skipped with a warning), those with their metrics."""
-    return [r for r in read_rows(path) if isinstance(r.get("metrics"), dict) and "seed" in r and "mode" in r]
+    """The Monte Carlo rows of ``results.jsonl`` (:func:`~aicbf_torch.sweeps.results.read_rows`): lines that are
+    not valid Monte Carlo rows (:func:`montecarlo_row_problem`) are skipped with a warning."""
+    return read_rows(path, check=montecarlo_row_problem)
 
 
 def run_montecarlo(
@@ -180,7 +245,10 @@ def run_montecarlo(
 
     get_scenario(family, seed=int(seeds[0]), mode=modes[0], T=T, **overrides)  # refuse bad settings up front
     wanted = {run_id(family, T, overrides, m, s) for m in modes for s in seeds}
-    with ResultStore(out_dir) as store:
+    from ..sweeps.runner import stop_on_signals
+
+    stopped: Interrupted | None = None
+    with ResultStore(out_dir, check=montecarlo_row_problem) as store:
         done = {r["run_id"] for r in store.open()}
         todo_modes = {m: [s for s in seeds if run_id(family, T, overrides, m, s) not in done] for m in modes}
         size = chunk_size or max(1, min(250, math.ceil(len(seeds) / workers)))
@@ -192,19 +260,70 @@ def run_montecarlo(
             if on_chunk is not None:
                 on_chunk(chunk, rows)
 
-        if backend == "ray":
-            _run_ray(chunks, workers, record)
-        elif workers == 1 or len(chunks) <= 1:
-            for chunk in chunks:
-                record(chunk, run_chunk(chunk))
-        else:
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                futures = {pool.submit(run_chunk, c): c for c in chunks}
-                for fut in as_completed(futures):
-                    record(futures[fut], fut.result())
-    latest = latest_rows(read_results(store.path))  # one row per (seed, mode) of these settings
-    return [row for key, row in latest.items() if key in wanted]
+        try:
+            with stop_on_signals():
+                if backend == "ray":
+                    _run_ray(chunks, workers, record)
+                elif workers == 1 or len(chunks) <= 1:
+                    for chunk in chunks:
+                        record(chunk, run_chunk(chunk))
+                else:
+                    _run_local(chunks, workers, record)
+        except Interrupted as stop:
+            stopped = stop
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # store.open() already warned about the same lines
+        latest = latest_rows(read_results(store.path))  # one row per (seed, mode) of these settings
+    rows = [row for key, row in latest.items() if key in wanted]
+    if stopped is not None:
+        if rows:
+            from .report import write_reports
+
+            user = {k: v for k, v in overrides.items() if MONTECARLO_DEFAULTS.get(k, object()) != v}
+            write_reports(rows, modes, out_dir, family, _command(family, seeds, modes, T, user)
+                          + f"  # stopped by signal {stopped.signum} after {len(rows)} of {len(wanted)} rows")
+        raise Interrupted(stopped.signum, rows) from None
+    return rows
+
+
+def _command(family: str, seeds: Sequence[int], modes: Sequence[str], T: float, overrides: Mapping[str, Any]) -> str:
+    """The ``aicbf montecarlo`` command line that runs (and resumes) these settings."""
+    contiguous = len(seeds) > 1 and list(seeds) == list(range(seeds[0], seeds[0] + len(seeds)))
+    seed_text = f"{seeds[0]}:{seeds[-1] + 1}" if contiguous else ",".join(map(str, seeds))
+    sets = "".join(f" --set {k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in overrides.items())
+    return f"aicbf montecarlo {family} --seeds {seed_text} --modes {','.join(modes)} --T {T:g}{sets}"
+
+
+def _run_local(chunks: list[Chunk], workers: int, record: Callable[[Chunk, list[dict]], None]) -> None:
+    """Run ``chunks`` on ``workers`` spawned processes that die with this one; stop them on any exit."""
+    from ..sweeps.runner import _init_worker
+
+    ctx = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                               initargs=(os.getpid(),))
+    futures: dict[Future, Chunk] = {}
+    clean = False
+    try:
+        futures = {pool.submit(run_chunk, c): c for c in chunks}
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                record(futures[fut], fut.result())
+        clean = True
+    except BrokenProcessPool as exc:
+        raise AicbfError(
+            "a Monte Carlo worker process died (killed, or out of memory: try a smaller --chunk); finished rows are "
+            "kept, run the same command again to resume"
+        ) from exc
+    finally:
+        if not clean:
+            for fut in futures:
+                fut.cancel()
+            for process in list(getattr(pool, "_processes", {}).values()):
+                if process.is_alive():
+                    process.terminate()
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _run_ray(chunks: list[Chunk], workers: int, record: Callable[[Chunk, list[dict]], None]) -> None:
@@ -212,17 +331,33 @@ def _run_ray(chunks: list[Chunk], workers: int, record: Callable[[Chunk, list[di
         import ray
     except ImportError as exc:
         raise ConfigError("backend 'ray' needs Ray: pip install 'aicbf-torch[ray]' (or use --backend local)") from exc
+    from ..sweeps.runner import RAY_POLL_S, deferred_signals, raise_if_stopped, reclaim_signals
+
     started = not ray.is_initialized()
     if started:
         ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    reclaim_signals()  # Ray's own SIGTERM handler would end the driver without reports
+    pending: list[Any] = []
+    clean = False
     try:
-        remote = ray.remote(num_cpus=1, max_retries=0)(run_chunk)
-        refs = {remote.remote(c): c for c in chunks}
-        pending = list(refs)
-        while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
-            for ref in ready:
-                record(refs[ref], ray.get(ref))
+        with deferred_signals():  # ray.wait rewrites exceptions raised by signal handlers
+            remote = ray.remote(num_cpus=1, max_retries=0)(run_chunk)
+            refs = {remote.remote(c): c for c in chunks}
+            pending = list(refs)
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1, timeout=RAY_POLL_S)
+                raise_if_stopped()
+                for ref in ready:
+                    record(refs[ref], ray.get(ref))
+                raise_if_stopped()
+        clean = True
     finally:
+        if not clean:
+            for ref in pending:
+                try:
+                    ray.cancel(ref, force=True)
+                except Exception as exc:  # noqa: BLE001 - cancelling is best effort while stopping
+                    warnings.warn(f"could not cancel a Ray task: {exc}", RuntimeWarning, stacklevel=2)
         if started:
             ray.shutdown()
+            reclaim_signals()

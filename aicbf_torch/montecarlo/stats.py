@@ -45,7 +45,8 @@ def aggregate(rows: list[dict]) -> dict:
         "goal_rate": reached / n if n else 0.0,
         "goal_ci95": list(wilson_interval(reached, n)),
         "median_time_to_goal": statistics.median(times) if times else None,
-        "min_distance_quantiles": _quantiles([r["metrics"]["min_true_distance"] for r in rows]),
+        "min_distance_quantiles": _quantiles([r["metrics"]["min_true_distance"] for r in rows
+                                              if r["metrics"]["min_true_distance"] is not None]),
         "bound_validity": statistics.fmean(validity) if validity else None,
         "bound_validity_min": min(validity) if validity else None,
         "scenarios_bound_below_99": sum(1 for v in validity if v < 0.99),

@@ -57,6 +57,14 @@ class _Mismatch(Exception):
     pass
 
 
+def _as_float(value: int | float) -> float:
+    """``float(value)``; an integer too large for a float becomes ``inf`` (with its sign)."""
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf if value > 0 else -math.inf
+
+
 def _coerce(hint: Any, value: Any) -> Any:
     origin = typing.get_origin(hint)
     if hint is Any:
@@ -77,7 +85,7 @@ def _coerce(hint: Any, value: Any) -> Any:
             return value
         raise _Mismatch
     if hint is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(_as_float(value)):
             return float(value)
         raise _Mismatch
     if hint is int:
@@ -128,7 +136,7 @@ def _numbers(value: Any) -> list[float]:
     if isinstance(value, bool):
         return []
     if isinstance(value, (int, float)):
-        return [float(value)]
+        return [_as_float(value)]
     if isinstance(value, (list, tuple)):
         return [v for item in value for v in _numbers(item)]
     return []

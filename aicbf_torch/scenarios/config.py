@@ -16,7 +16,7 @@ from ..control.config import ControllerConfig, RobustConfig
 from ..exceptions import ConfigError
 from ..observers.bank import ObserverBank
 from ..observers.config import LawConfig, ObserverConfig
-from .coerce import coerce_setting
+from .coerce import coerce_setting, describe
 
 MODES = ("none", "cbf", "aicbf", "oracle", "raicbf", "rcbf")
 """``none``: nominal control only; ``cbf``: the barrier on the estimates without margin; ``aicbf``: with the
@@ -112,12 +112,29 @@ class ScenarioConfig:
                 raise ConfigError(f"{name} must be a positive integer, got {value!r}")
         if self.dtype not in ("float32", "float64"):
             raise ConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        _check_device_name(self.device)
+        self._check_local_state()
         n = len(self.external.z0)
         if n == 0 or len(self.external.goals) != n:
             raise ConfigError(
                 f"external.z0 lists {n} agents and external.goals {len(self.external.goals)}; "
                 "give one start (4 values) and one goal (2 values) per external agent"
             )
+
+    def _check_local_state(self) -> None:
+        """``x0`` and ``x_goal`` must hold one value per state of the local model."""
+        from ..dynamics.local import LOCAL_MODELS
+
+        model = LOCAL_MODELS.get(self.local_model)
+        n = getattr(model, "state_dim", None)
+        if n is None:
+            return
+        for name in ("x0", "x_goal"):
+            value = getattr(self, name)
+            if len(value) != n:
+                example = "[" + ", ".join(["0.0"] * n) + "]"
+                raise ConfigError(f"{name} = {value!r} has {len(value)} values; the local model {self.local_model!r} "
+                                  f"has {n} states, so give {n} values (e.g. --set {name}={example})")
 
     @property
     def n_agents(self) -> int:
@@ -183,10 +200,12 @@ class ScenarioConfig:
                     where = ".".join(parts[:depth]) or "the scenario"
                     raise ConfigError(f"unknown setting {key!r}: {part!r} is not a section of {where}; sections "
                                       f"there: {', '.join(_sections(target)) or 'none'}")
-                target = getattr(target, part)
+                parent, target = target, getattr(target, part)
                 if not dataclasses.is_dataclass(target):
-                    raise ConfigError(f"unknown setting {key!r}: {'.'.join(parts[:depth + 1])!r} is a setting, "
-                                      "not a section; set it as a whole")
+                    name = ".".join(parts[:depth + 1])
+                    kind = describe(typing.get_type_hints(type(parent))[part])
+                    raise ConfigError(f"unknown setting {key!r}: {name!r} is a setting, not a section: {name} takes "
+                                      f"{kind}, so it has no keys below it; set it as a whole, e.g. --set {name}=...")
             leaf = parts[-1]
             if not dataclasses.is_dataclass(target) or leaf not in _field_names(target):
                 valid = ", ".join(sorted(_field_names(target))) if dataclasses.is_dataclass(target) else ""
@@ -194,6 +213,20 @@ class ScenarioConfig:
             hint = typing.get_type_hints(type(target))[leaf]
             setattr(target, leaf, coerce_setting(key, hint, value))
         return _revalidate(cfg)
+
+
+DEVICE_TYPES = ("cpu", "cuda", "mps")
+"""The torch device types a scenario may name (``cuda`` and ``cuda:I`` for one GPU)."""
+
+
+def _check_device_name(device: Any) -> None:
+    """Raise :class:`ConfigError` unless ``device`` is a device name such as ``cpu`` or ``cuda:0``."""
+    try:
+        parsed = torch.device(device) if isinstance(device, (str, torch.device)) else None
+    except (RuntimeError, ValueError, TypeError):
+        parsed = None
+    if parsed is None or parsed.type not in DEVICE_TYPES:
+        raise ConfigError(f"device {device!r} is not a torch device name; use cpu, cuda, cuda:I or mps")
 
 
 def _field_names(obj: Any) -> set[str]:
@@ -228,3 +261,5 @@ def parse_value(text: str) -> Any:
         return json.loads(text)
     except json.JSONDecodeError:
         return text
+    except RecursionError:
+        raise ConfigError(f"the value {text[:40]!r}... nests lists too deeply; give a flat value") from None

@@ -181,7 +181,7 @@ SCENARIOS.add("maneuver", lambda: random_scenario(maneuver=True))
 SCENARIOS.add("maneuver/full-output", lambda: random_scenario(full_output=True, maneuver=True))
 
 
-def get_scenario(name: str, **overrides: object) -> ScenarioConfig:
+def get_scenario(name: str, /, **overrides: object) -> ScenarioConfig:
     """A fresh config of scenario ``name``; ``overrides`` are dotted keys, e.g. ``{"law.alpha": 2.0}``.
 
     ``random-N`` / ``maneuver-N`` give the seeded families with ``N`` agents; for a family,

@@ -27,8 +27,10 @@ from torch import nn
 from ..barriers.base import Barrier, as_barrier
 from ..barriers.class_k import make_class_k
 from ..barriers.library import make_barrier
+from ..barriers.lie import BarrierRows
 from ..barriers.margin import estimation_margin
 from ..compiling import compiled
+from ..control.clf import CLFTerms
 from ..control.controller import SafetyController
 from ..control.nominal import PDNominal
 from ..control.qp import QPStatus
@@ -39,6 +41,7 @@ from ..exceptions import ConfigError, ShapeError
 from ..laws.base import ObserverLaw
 from ..laws.derivatives import OutputDerivative
 from ..observers.bank import ObserverBank
+from ..resources import check_resources
 from ..scenarios.config import ROBUST_MODES, ScenarioConfig
 from .metrics import RunningMetrics
 from .record import SimulationRecord
@@ -108,6 +111,7 @@ def build_simulation(
     if scenarios is not None:
         batch_scenarios([config.replace(batch=1), *scenarios])  # the settings must agree with config's
         config = batch_scenarios(scenarios)
+    check_resources(config)
     if barrier is not None and config.mode in ROBUST_MODES:
         raise ConfigError(f"mode {config.mode!r} builds its own robust position rows and takes no user barrier; "
                           "pass the barrier with mode 'aicbf', 'cbf' or 'oracle'")
@@ -308,6 +312,9 @@ class StepTimer:
     def __exit__(self, *exc: object) -> None:
         self.totals[self._name] = self.totals.get(self._name, 0.0) + time.perf_counter() - self._started
 
+    def on_qp(self, rows: BarrierRows, clf_terms: CLFTerms, u_nom: torch.Tensor, clf_rate: float) -> None:
+        """Called with every step's QP inputs (estimate and oracle modes); a hook for subclasses."""
+
 
 class _NoTimer:
     def __call__(self, name: str) -> contextlib.nullcontext:
@@ -365,6 +372,8 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
             with section("qp"):
                 rows, clf_terms, _, _ = RowsAndCLF.unpack(out["rows"])
                 result = controller.solve(x, rows, clf_terms, out["u_nom"])
+            if timer is not None:
+                timer.on_qp(rows, clf_terms, out["u_nom"], controller.config.clf_rate)
             zhat, zhat_dot, margin, objective = out["zhat"], out["zhat_dot"], out["margin"], out["objective"]
             h_true, distance = out["h_true"], out["distance"]
         else:

@@ -1,21 +1,31 @@
-"""``aicbf ablate SWEEP.toml --out DIR [--workers K] [--backend local|ray]``.
+"""``aicbf ablate SWEEP.toml --out DIR [--workers K] [--backend local|ray] [--overwrite]``.
 
 :func:`add_ablate_command` adds the sub-command to an ``argparse`` sub-parser set; its
 ``func`` returns the exit code: 0 all runs finished, 1 some failed, 2 a bad sweep file or
-option, ``128 + signal`` when SIGTERM / SIGINT stopped the sweep (finished runs are kept; run
-the same command again to resume).
+option (one ``aicbf: error:`` line), ``128 + signal`` when SIGTERM / SIGINT stopped the sweep
+(finished runs are kept; run the same command again to resume). ``--out`` may be new, empty or
+hold the same sweep (resumed); a folder of another sweep or of something else is refused unless
+``--overwrite``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
+import warnings
 from pathlib import Path
 
-from ..exceptions import AicbfError
+from ..exceptions import AicbfError, ConfigError, SweepError
+from ..outputs import Owner, output_path, prepare_output_dir
 from ..scenarios import parse_value
+from .results import RESULTS_NAME, read_rows
 from .runner import BACKENDS, run_sweep
-from .spec import load_sweep
+from .spec import Sweep, check_runs, load_sweep
+
+SWEEP_FILES = frozenset({RESULTS_NAME, "results.csv", "summary.md", "plots", "tb", "checkpoints", "sweep.json"})
+"""The outputs of a sweep folder (besides hidden lock and temporary files)."""
 
 
 def _parse_sets(items: list[str]) -> dict[str, object]:
@@ -23,24 +33,92 @@ def _parse_sets(items: list[str]) -> dict[str, object]:
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
-            raise AicbfError(f"--set expects key=value (e.g. --set T=2.0), got {item!r}")
+            raise ConfigError(f"--set expects key=value (e.g. --set T=2.0), got {item!r}")
         overrides[key.strip()] = parse_value(value.strip())
     return overrides
 
 
+def check_unlocked(folder: Path) -> None:
+    """Raise :class:`SweepError` when another process holds the result-store lock of ``folder``."""
+    lock = folder / ".results.lock"
+    if not lock.is_file():
+        return
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock
+        return
+    try:
+        fd = os.open(lock, os.O_RDWR)
+    except OSError:
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+    except OSError as exc:
+        raise SweepError(f"another process is writing to {folder}; wait for it to finish or use another --out") from exc
+    finally:
+        os.close(fd)
+
+
+def sweep_owner(sweep: Sweep) -> Owner:
+    """The :data:`~aicbf_torch.outputs.Owner` of a sweep folder: the same sweep (name and scenario in its
+    ``sweep.json``, or only its rows) is resumed; another sweep or other files are refused."""
+
+    def owner(folder: Path) -> str | None:
+        described = None
+        try:
+            described = json.loads((folder / "sweep.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            pass
+        if isinstance(described, dict):
+            if described.get("name") == sweep.name and described.get("scenario") == sweep.scenario:
+                return None
+            return f"the sweep {described.get('name')!r} of scenario {described.get('scenario')!r} (sweep.json)"
+        names = sorted(e.name for e in folder.iterdir())
+        foreign = [n for n in names if n not in SWEEP_FILES and not n.startswith(".")]  # locks, temporary files
+        if foreign:
+            return f"files that are not a sweep's ({', '.join(foreign[:5])})"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rows = read_rows(folder / RESULTS_NAME) if (folder / RESULTS_NAME).is_file() else []
+        other = [r for r in rows if r.get("sweep") != sweep.name or "family" in r]
+        if not other:
+            return None
+        if "family" in other[0]:
+            return f"Monte Carlo rows of family {other[0]['family']!r} in {RESULTS_NAME}"
+        return f"rows of the sweep {other[0].get('sweep')!r} in {RESULTS_NAME}"
+
+    return owner
+
+
+def _dry_run(sweep: Sweep) -> int:
+    problems = check_runs(sweep)
+    if problems:
+        raise SweepError(f"sweep file {sweep.source}: {len(problems)} of {len(sweep.runs)} runs cannot be built: "
+                         + "; ".join(problems))
+    print(f"sweep {sweep.name}: {len(sweep.runs)} valid runs of scenario {sweep.scenario} "
+          f"(axes: {', '.join(sweep.axis_names)})")
+    for run in sweep.runs:
+        print(f"  {run.index:4d} {run.run_id} {run.params}")
+    return 0
+
+
 def cmd_ablate(args: argparse.Namespace) -> int:
     """Validate the sweep file, run what is not finished yet, write the reports; returns the exit code."""
+    from ..cli import report_error
+
     try:
-        sweep = load_sweep(args.sweep, base_overrides=_parse_sets(args.set or []))
+        out = output_path(args.out)
+        sweep = load_sweep(args.sweep, base_overrides=_parse_sets(args.set or []), report_all=args.dry_run)
         if args.dry_run:
-            print(f"sweep {sweep.name}: {len(sweep.runs)} valid runs of scenario {sweep.scenario} "
-                  f"(axes: {', '.join(sweep.axis_names)})")
-            for run in sweep.runs:
-                print(f"  {run.index:4d} {run.run_id} {run.params}")
-            return 0
+            return _dry_run(sweep)
+        if args.workers is not None and args.workers < 1:
+            raise SweepError(f"--workers must be a positive integer, got {args.workers}")
+        check_unlocked(out)
+        out = prepare_output_dir(out, overwrite=getattr(args, "overwrite", False), owner=sweep_owner(sweep))
         outcome = run_sweep(
             sweep,
-            args.out,
+            out,
             workers=args.workers,
             backend=args.backend,
             address=args.address,
@@ -50,8 +128,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
             progress=not args.quiet,
         )
     except AicbfError as exc:
-        print(f"aicbf ablate: error: {exc}", file=sys.stderr)
-        return 2
+        return report_error(exc)
     done = len(outcome.rows)
     print(f"sweep {sweep.name}: {done}/{len(sweep.runs)} runs in {outcome.out_dir}/results.jsonl "
           f"(ran {outcome.ran}, skipped {outcome.skipped} finished, {outcome.failed} failed)")
@@ -73,8 +150,9 @@ def add_ablate_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("sweep", type=Path, help="the sweep file (TOML), e.g. notebooks/sweeps/activation_width.toml")
-    p.add_argument("--out", type=Path, required=True, help="sweep folder: results.jsonl, results.csv, summary.md, "
-                   "plots/, tb/, checkpoints/")
+    p.add_argument("--out", required=True, help="sweep folder: results.jsonl, results.csv, summary.md, plots/, "
+                   "tb/, checkpoints/; a folder of the same sweep resumes, another is refused unless --overwrite")
+    p.add_argument("--overwrite", action="store_true", help="replace the contents of a non-empty --out folder")
     p.add_argument("--workers", type=int, help="parallel runs (default: the CPU count)")
     p.add_argument("--backend", choices=BACKENDS, default="local", help="local processes (default) or Ray tasks")
     p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")

@@ -22,10 +22,11 @@ import io
 import json
 import os
 import warnings
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from ..atomic import atomic_write_bytes
 from ..exceptions import SweepError
 from ..jsonsafe import json_clean
 
@@ -40,12 +41,77 @@ def comparable_row(row: Mapping[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in row.items() if k not in VOLATILE_FIELDS}
 
 
-def read_rows(path: str | Path, repair: bool = False) -> list[dict[str, Any]]:
+RowCheck = Callable[[Mapping[str, Any]], "str | None"]
+"""A row validator: the reason a row is unusable, or None when it is fine."""
+
+_FIELD_TYPES: dict[str, tuple[type, ...]] = {
+    "index": (int,),
+    "sweep": (str,),
+    "scenario": (str,),
+    "status": (str,),
+    "error": (str, type(None)),
+    "params": (dict,),
+    "overrides": (dict,),
+    "metrics": (dict, type(None)),
+    "artifacts": (dict, type(None)),
+    "timing": (dict, type(None)),
+    "warnings": (list, type(None)),
+    "traceback": (str, type(None)),
+    "family": (str,),
+    "seed": (int,),
+    "mode": (str,),
+    "T": (int, float),
+    "settings": (dict,),
+}
+"""The type of each known row field, checked when the field is present."""
+
+_TYPE_NAMES = {int: "an integer", float: "a number", str: "a string", dict: "an object", list: "a list",
+               type(None): "null"}
+
+
+def row_problem(row: Any) -> str | None:
+    """Why ``row`` (one parsed line) is not a usable result row, or None.
+
+    A row is a JSON object with a non-empty string ``run_id``; every known field present
+    (``status``, ``params``, ``metrics``, ``seed``, ``mode``, ...) has its documented type
+    (booleans are not integers). Unknown fields are allowed.
+    """
+    if not isinstance(row, dict):
+        return f"it is {type(row).__name__}, not a JSON object"
+    run_id = row.get("run_id")
+    if "run_id" not in row:
+        return "it has no run_id"
+    if not isinstance(run_id, str) or not run_id:
+        return f"its run_id is {_describe(run_id)}, not a non-empty string"
+    for key, types in _FIELD_TYPES.items():
+        if key not in row:
+            continue
+        value = row[key]
+        if isinstance(value, bool) or not isinstance(value, types):
+            wanted = " or ".join(_TYPE_NAMES[t] for t in types)
+            return f"its {key!r} is {_describe(value)}, not {wanted}"
+    if row.get("status") not in (None, "ok", "failed"):
+        return f"its status is {row['status']!r}, not 'ok' or 'failed'"
+    return None
+
+
+def _describe(value: Any) -> str:
+    text = json.dumps(value, default=str)
+    if len(text) > 40:
+        text = text[:37] + "..."
+    kind = "null" if value is None else {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
+                                          list: "a list", dict: "an object"}.get(type(value), type(value).__name__)
+    return f"{kind} ({text})"
+
+
+def read_rows(path: str | Path, repair: bool = False, check: RowCheck | None = row_problem) -> list[dict[str, Any]]:
     """Every complete row of a ``results.jsonl`` file, in file order ([] if it does not exist).
 
     A last line cut short (the sweep was killed while writing it) is skipped with a warning;
     with ``repair`` the file is truncated to its last complete line so appends stay line-aligned.
-    A broken line elsewhere is skipped with a warning.
+    A broken line elsewhere (not JSON, or a row ``check`` refuses: wrong field types, no
+    ``run_id``) is skipped with a warning naming the file and line; the file keeps it, and a
+    resumed sweep redoes that run. ``check=None`` keeps every JSON object with a ``run_id``.
     """
     path = Path(path)
     if path.is_dir():
@@ -61,13 +127,17 @@ def read_rows(path: str | Path, repair: bool = False) -> list[dict[str, Any]]:
             continue
         try:
             row = json.loads(line)
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            warnings.warn(f"{path}: line {number} is not a JSON row and is skipped", stacklevel=2)
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
+            warnings.warn(f"{path}: line {number} is not a JSON row and is skipped; its run will be redone",
+                          stacklevel=2)
             continue
-        if isinstance(row, dict) and "run_id" in row:
+        problem = check(row) if check is not None else (
+            None if isinstance(row, dict) and isinstance(row.get("run_id"), str) else "it has no run_id")
+        if problem is None:
             rows.append(row)
         else:
-            warnings.warn(f"{path}: line {number} is not a sweep row (no run_id) and is skipped", stacklevel=2)
+            warnings.warn(f"{path}: line {number} is not a valid result row ({problem}) and is skipped; its run "
+                          "will be redone", stacklevel=2)
     if tail.strip():
         warnings.warn(
             f"{path}: the last line is incomplete (the sweep was stopped while writing it); its run will be redone",
@@ -96,17 +166,22 @@ class ResultStore:
     ``DIR/.results.lock`` (POSIX) and refuses a second writer with :class:`SweepError`.
     """
 
-    def __init__(self, out_dir: str | Path) -> None:
+    def __init__(self, out_dir: str | Path, check: RowCheck | None = row_problem) -> None:
         self.out_dir = Path(out_dir)
         self.path = self.out_dir / RESULTS_NAME
+        self.check = check
         self._fd: int | None = None
         self._lock_fd: int | None = None
 
     def open(self) -> list[dict[str, Any]]:
-        """Lock the store, repair a cut-off last line and return the rows already written."""
+        """Lock the store, repair a cut-off last line and return the valid rows already written.
+
+        Lines that are not valid rows (see :func:`read_rows`) are skipped with a warning and kept
+        in the file.
+        """
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self._lock()
-        rows = read_rows(self.path, repair=True)
+        rows = read_rows(self.path, repair=True, check=self.check)
         self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         return rows
 
@@ -166,6 +241,7 @@ METRIC_COLUMNS = (
     "margin_validity",
     "qp_failures",
     "cbf_relaxed_steps",
+    "nonfinite_rows_steps",
     "max_delta",
 )
 
@@ -201,9 +277,5 @@ def _cell(value: Any) -> Any:
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file and a rename."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
+    """Write ``text`` to ``path`` atomically (:func:`aicbf_torch.atomic.atomic_write_bytes`)."""
+    return atomic_write_bytes(path, text.encode("utf-8"))

@@ -8,12 +8,14 @@ SIGTERM or Ctrl-C resumes where it stopped.
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import json
 import multiprocessing
 import os
 import shutil
 import signal
+import sys
 import threading
 import time
 import traceback
@@ -28,7 +30,7 @@ from typing import Any
 
 import torch
 
-from ..exceptions import SweepError
+from ..exceptions import Interrupted, SweepError
 from .results import ResultStore, json_clean, latest_rows, rows_to_csv, write_text_atomic
 from .spec import RunSpec, Sweep
 
@@ -122,6 +124,7 @@ def run_metrics(result: Any, threshold: float, converge_on: str = "position") ->
             "margin_validity": s["margin_validity"],
             "qp_failures": s["qp_failures"],
             "cbf_relaxed_steps": s["cbf_relaxed_steps"],
+            "nonfinite_rows_steps": s.get("nonfinite_rows_steps", 0),
             "max_delta": s["max_delta"],
         }
     )
@@ -206,35 +209,152 @@ def execute_run(task: RunTask) -> dict[str, Any]:
     return json_clean(row)
 
 
-def _init_worker() -> None:
-    """Process-pool initializer: one torch thread, Ctrl-C left to the parent."""
+PR_SET_PDEATHSIG = 1
+"""``prctl`` option (Linux): the signal a process receives when its parent dies."""
+WATCHDOG_POLL_S = 0.5
+"""How often a worker's watchdog thread checks that its parent process still exists [s]."""
+
+
+def die_with_parent(parent_pid: int | None = None, poll_s: float = WATCHDOG_POLL_S) -> None:
+    """Make this (worker) process end as soon as its parent process does, even after ``kill -9``.
+
+    On Linux ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` asks the kernel to kill this process when its
+    parent dies; on every platform a daemon thread also polls ``os.getppid()`` every ``poll_s``
+    seconds and kills this process once it changes (the parent died, the process was re-parented).
+    ``parent_pid`` is the expected parent (default: the current one); if it is already gone, this
+    process exits at once.
+    """
+    parent = os.getppid() if parent_pid is None else int(parent_pid)
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass  # the watchdog below still covers it
+    if os.getppid() != parent:
+        _end_now()  # the parent died before the death signal was armed
+    threading.Thread(target=_watch_parent, args=(parent, poll_s), name="aicbf-parent-watchdog", daemon=True).start()
+
+
+def _watch_parent(parent: int, poll_s: float) -> None:
+    """Return only by ending the process, once the parent ``parent`` is gone.
+
+    Waits on the multiprocessing parent sentinel where there is one (it becomes ready when the
+    parent exits, on every platform) and checks ``os.getppid()`` every ``poll_s`` seconds.
+    """
+    from multiprocessing.connection import wait as wait_ready
+
+    holder = multiprocessing.parent_process()
+    sentinel = getattr(holder, "sentinel", None)
+    while True:
+        if sentinel is not None:
+            try:
+                if wait_ready([sentinel], timeout=poll_s):
+                    break
+            except (OSError, ValueError):
+                sentinel = None
+        else:
+            time.sleep(poll_s)
+        if os.getppid() != parent:
+            break
+    _end_now()
+
+
+def _end_now() -> None:
+    """End this process at once, as the kernel's parent-death signal would (no cleanup, no atexit)."""
+    try:
+        if hasattr(signal, "SIGKILL"):
+            os.kill(os.getpid(), signal.SIGKILL)
+    finally:
+        os._exit(1)
+
+
+def _init_worker(parent_pid: int | None = None) -> None:
+    """Process-pool initializer: one torch thread, Ctrl-C left to the parent, death with the parent."""
+    die_with_parent(parent_pid)
     torch.set_num_threads(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-class _Stopped(BaseException):
-    """Raised in the parent by the SIGTERM / SIGINT handler."""
+_Stopped = Interrupted
+"""Raised in the parent by the SIGTERM / SIGINT handler of :func:`stop_on_signals`."""
 
-    def __init__(self, signum: int) -> None:
-        super().__init__(signum)
-        self.signum = signum
+_STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+RAY_POLL_S = 0.5
+"""How long a Ray backend waits for a result before it checks for a stop signal [s]."""
+
+
+class _SignalState:
+    """What the handler of :func:`stop_on_signals` has seen (one run at a time per process)."""
+
+    active = False
+    deferred = False
+    signum: int | None = None
+
+
+def _raise_stopped(signum: int, frame: object) -> None:
+    """Signal handler: the first SIGTERM / SIGINT raises :class:`Interrupted` (or, while deferred, is recorded
+    for :func:`raise_if_stopped`); later ones are ignored (SIGTERM) or force a ``KeyboardInterrupt`` (a second
+    Ctrl-C), so the cleanup of the first one completes."""
+    if _SignalState.signum is not None:
+        if signum == signal.SIGINT and not _SignalState.deferred:
+            raise KeyboardInterrupt
+        return
+    _SignalState.signum = signum
+    if not _SignalState.deferred:
+        raise Interrupted(signum)
+
+
+def raise_if_stopped() -> None:
+    """Raise :class:`~aicbf_torch.exceptions.Interrupted` if a stop signal arrived while signals were deferred."""
+    if _SignalState.signum is not None:
+        raise Interrupted(_SignalState.signum)
 
 
 @contextmanager
-def _stop_on_signals() -> Iterator[None]:
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
+def deferred_signals() -> Iterator[None]:
+    """Inside the block the stop signals are only recorded; call :func:`raise_if_stopped` to act on them.
 
-    def handler(signum: int, frame: object) -> None:
-        raise _Stopped(signum)
-
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
+    For code that blocks in foreign C calls which swallow or rewrite exceptions raised by signal
+    handlers (``ray.wait`` turns them into ``SystemExit(1)`` or a bare ``KeyboardInterrupt``).
+    """
+    before = _SignalState.deferred
+    _SignalState.deferred = True
     try:
         yield
     finally:
+        _SignalState.deferred = before
+
+
+def reclaim_signals() -> None:
+    """Re-install the handler of :func:`stop_on_signals` (e.g. after ``ray.init`` installed Ray's own)."""
+    if _SignalState.active and threading.current_thread() is threading.main_thread():
+        for s in _STOP_SIGNALS:
+            signal.signal(s, _raise_stopped)
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """Inside the block SIGTERM and SIGINT raise :class:`~aicbf_torch.exceptions.Interrupted` (main thread only).
+
+    The previous handlers are restored on exit. A second SIGTERM while the run is being stopped is
+    ignored, so the cleanup (workers stopped, reports written, Ray shut down) completes.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, _raise_stopped) for s in _STOP_SIGNALS}
+    _SignalState.signum, _SignalState.deferred, _SignalState.active = None, False, True
+    try:
+        yield
+    finally:
+        _SignalState.active = False
         for s, h in previous.items():
             signal.signal(s, h)
+        _SignalState.signum, _SignalState.deferred = None, False
+
+
+_stop_on_signals = stop_on_signals
 
 
 def _tasks(sweep: Sweep, runs: list[RunSpec], out_dir: Path, tensorboard: bool, checkpoints: bool) -> list[RunTask]:
@@ -257,7 +377,8 @@ def _run_inline(tasks: list[RunTask], on_row: Callable[[dict], None]) -> None:
 
 def _run_local(tasks: list[RunTask], workers: int, on_row: Callable[[dict], None]) -> None:
     ctx = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                               initargs=(os.getpid(),))
     futures: set[Future] = set()
     clean = False
     try:
@@ -301,18 +422,22 @@ def _run_ray(tasks: list[RunTask], workers: int | None, address: str | None, on_
                 "instance"
             ) from exc
         started = True
+    reclaim_signals()  # Ray's own SIGTERM handler would end the driver without reports
     remote = ray.remote(num_cpus=1, max_retries=0)(execute_run)
     limit = workers or len(tasks)
     queue = list(tasks)
     inflight: list[Any] = []
     clean = False
     try:
-        while queue or inflight:
-            while queue and len(inflight) < limit:
-                inflight.append(remote.remote(queue.pop(0)))
-            done, inflight = ray.wait(inflight, num_returns=1)
-            for ref in done:
-                on_row(ray.get(ref))
+        with deferred_signals():  # ray.wait rewrites exceptions raised by signal handlers
+            while queue or inflight:
+                while queue and len(inflight) < limit:
+                    inflight.append(remote.remote(queue.pop(0)))
+                done, inflight = ray.wait(inflight, num_returns=1, timeout=RAY_POLL_S)
+                raise_if_stopped()
+                for ref in done:
+                    on_row(ray.get(ref))
+                raise_if_stopped()
         clean = True
     finally:
         if not clean:
@@ -323,6 +448,7 @@ def _run_ray(tasks: list[RunTask], workers: int | None, address: str | None, on_
                     warnings.warn(f"could not cancel a Ray task: {exc}", stacklevel=2)
         if started:
             ray.shutdown()
+            reclaim_signals()
 
 
 def run_sweep(

@@ -203,8 +203,10 @@ def _apply(cfg: ScenarioConfig, overrides: dict[str, Any], name: str, where: str
 
 def dry_build(cfg: ScenarioConfig) -> None:
     """Build every part of ``cfg``'s run without running it; raises what the build raises."""
+    from ..resources import check_resources
     from ..sim.closed_loop import build_simulation
 
+    check_resources(cfg)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         cfg.observer.network_options()
@@ -214,16 +216,36 @@ def dry_build(cfg: ScenarioConfig) -> None:
 def _build_problem(cfg: ScenarioConfig) -> str | None:
     try:
         dry_build(cfg)
-    except (AicbfError, TypeError, ValueError, KeyError, IndexError) as exc:
+    except AicbfError as exc:
+        return str(exc)
+    except (TypeError, ValueError, KeyError, IndexError, RuntimeError, AttributeError) as exc:
         return f"{type(exc).__name__}: {exc}"
     return None
+
+
+def check_runs(sweep: Sweep) -> list[str]:
+    """Build every run of ``sweep`` (its own seed included) as :func:`dry_build` does; the problems found.
+
+    Each problem reads ``run INDEX (RUN_ID) {params}: message``; an empty list means every run builds.
+    """
+    problems = []
+    for run in sweep.runs:
+        try:
+            cfg = sweep.config(run)
+        except AicbfError as exc:
+            problems.append(f"run {run.index} ({run.run_id}) {_fmt(run.params)}: {exc}")
+            continue
+        problem = _build_problem(cfg)
+        if problem is not None:
+            problems.append(f"run {run.index} ({run.run_id}) {_fmt(run.params)}: {problem}")
+    return problems
 
 
 def _axis_values(name: str, raw: Any, method: str, where: str) -> list[Any] | dict[str, Any]:
     if isinstance(raw, list):
         if not raw:
             raise SweepError(f"{where}axes.{name} is empty; give at least one value")
-        if len({json.dumps(v, sort_keys=True) for v in raw}) != len(raw):
+        if len({json.dumps(v, sort_keys=True, default=str) for v in raw}) != len(raw):
             raise SweepError(f"{where}axes.{name} = {raw!r} repeats a value; list each value once")
         return raw
     if isinstance(raw, dict):
@@ -239,8 +261,13 @@ def _axis_values(name: str, raw: Any, method: str, where: str) -> list[Any] | di
                 + (f"; unknown keys {sorted(unknown)}" if unknown else "")
             )
         low, high = raw["low"], raw["high"]
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (low, high)) or not low < high:
-            raise SweepError(f"{where}axes.{name}: low and high must be numbers with low < high, got {low!r}, {high!r}")
+        if (not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (low, high))
+                or not low < high):
+            raise SweepError(f"{where}axes.{name}: low and high must be finite numbers with low < high, got {low!r}, "
+                             f"{high!r}")
+        for key in ("log", "integer"):
+            if not isinstance(raw.get(key, False), bool):
+                raise SweepError(f"{where}axes.{name}.{key} = {raw[key]!r}; write true or false")
         if raw.get("log", False) and low <= 0:
             raise SweepError(f"{where}axes.{name}: a log range needs low > 0, got {low!r}")
         return dict(raw)
@@ -268,19 +295,25 @@ def _check_table(table: Any, name: str, where: str) -> dict[str, Any]:
     return table
 
 
-def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mapping[str, Any] | None = None) -> Sweep:
+def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mapping[str, Any] | None = None,
+                *, report_all: bool = False) -> Sweep:
     """Validate the parsed sweep file ``data`` and expand it into runs.
 
     Args:
         data: the TOML document as a dict (tables ``sweep``, ``base``, ``axes``).
         source: the file name used in messages and as the default sweep name.
         base_overrides: dotted settings applied after ``[base]`` (e.g. ``{"T": 1.0}`` for a quick run).
+        report_all: go on past an invalid axis value or configuration and raise one error listing all
+            of them (what ``aicbf ablate --dry-run`` reports) instead of stopping at the first.
 
     Raises:
         SweepError: an unknown table or key, a bad value, or an invalid combination (unless
             ``skip_invalid = true``); the message names the key and the fix.
     """
     where = _where(source)
+    if not isinstance(data, Mapping):
+        raise SweepError(f"{where}a sweep is a table with [sweep], [base] and [axes], got {type(data).__name__}")
+    problems: list[str] = []
     unknown_tables = set(data) - {"sweep", "base", "axes"}
     if unknown_tables:
         raise SweepError(
@@ -315,7 +348,8 @@ def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mappi
     if converge_on not in CONVERGE_ON:
         raise SweepError(f"{where}sweep.converge_on = {converge_on!r}; use one of {', '.join(CONVERGE_ON)}")
     threshold = settings.get("converge_threshold", 0.1)
-    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not threshold > 0:
+    if (isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not threshold > 0
+            or not math.isfinite(threshold)):
         raise SweepError(f"{where}sweep.converge_threshold = {threshold!r}; give a number > 0, e.g. 0.1")
     if method == "random":
         samples = settings.get("samples")
@@ -352,9 +386,20 @@ def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mappi
             raise SweepError(f"{where}axes.{name} sets {dotted}, which [base] fixes too; remove it from one of them")
         spec = _axis_values(name, raw, method, where)
         if isinstance(spec, list):
-            spec = [_coerce(base_cfg, dotted, v, f"axes.{name}", where) for v in spec]
+            good = []
             for v in spec:
-                _apply(base_cfg, {dotted: v}, f"axes.{name} = {v!r}", where)
+                try:
+                    v = _coerce(base_cfg, dotted, v, f"axes.{name}", where)
+                    _apply(base_cfg, {dotted: v}, f"axes.{name} = {v!r}", where)
+                except SweepError as exc:
+                    if not report_all:
+                        raise
+                    problems.append(str(exc).removeprefix(where))
+                    continue
+                good.append(v)
+            spec = good
+            if not spec:
+                continue
         else:
             low = _coerce(base_cfg, dotted, spec["low"], f"axes.{name}.low", where)
             _apply(base_cfg, {dotted: low}, f"axes.{name}", where)
@@ -391,10 +436,18 @@ def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mappi
             dropped.append(dict(combo, reason=problem))
             continue
         culprit = _culprit(base_cfg, axes, combo)
+        if report_all:
+            problems.append(f"the configuration {_fmt(combo)} is invalid{culprit}: {problem}")
+            continue
         raise SweepError(
             f"{where}the configuration {_fmt(combo)} is invalid{culprit}: {problem}. Fix or remove the value, "
             "narrow the axes so the combination is not generated, or set skip_invalid = true in [sweep] to drop "
             "such combinations"
+        )
+    if problems:
+        raise SweepError(
+            f"{where}{len(problems)} problem(s): " + "; ".join(f"({i}) {p}" for i, p in enumerate(problems, 1))
+            + ". Fix or remove these values, or set skip_invalid = true in [sweep] to drop invalid combinations"
         )
     if dropped:
         warnings.warn(
@@ -466,7 +519,7 @@ def _combinations(specs: dict[str, list[Any] | dict[str, Any]], method: str, sam
     keys: set[str] = set()
     for _ in range(max(1, samples) * 50):
         combo = {n: _sample(specs[n], rng) for n in names}
-        key = json.dumps(combo, sort_keys=True)
+        key = json.dumps(combo, sort_keys=True, default=str)
         if key not in keys:
             keys.add(key)
             out.append(combo)
@@ -480,23 +533,32 @@ def _combinations(specs: dict[str, list[Any] | dict[str, Any]], method: str, sam
     return out
 
 
-def load_sweep(path: str | Path, base_overrides: Mapping[str, Any] | None = None) -> Sweep:
+def load_sweep(path: str | Path, base_overrides: Mapping[str, Any] | None = None, *,
+               report_all: bool = False) -> Sweep:
     """Read and validate the sweep file ``path`` (see the module docstring for the format).
 
-    ``base_overrides``: dotted settings applied on top of ``[base]``, e.g. ``{"T": 1.0}``.
+    ``base_overrides``: dotted settings applied on top of ``[base]``, e.g. ``{"T": 1.0}``;
+    ``report_all``: see :func:`parse_sweep`.
 
     Raises:
-        SweepError: the file is missing, not TOML, or holds a bad key or value (named).
+        SweepError: the file is missing, not UTF-8, not TOML, or holds a bad key or value (named).
     """
     path = Path(path)
     if tomllib is None:
         raise SweepError("reading sweep files needs Python >= 3.11 (tomllib); or pass the parsed dict to parse_sweep")
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as exc:
-        raise SweepError(f"cannot read sweep file {path}: {exc.strerror}; check the path") from exc
+        raise SweepError(f"cannot read sweep file {path}: {exc.strerror or exc}; check the path") from exc
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise SweepError(f"sweep file {path} is not UTF-8 text (byte {exc.start} is {raw[exc.start:exc.start + 1]!r}); "
+                         "save it as UTF-8") from exc
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SweepError(f"sweep file {path} is not valid TOML: {exc}") from exc
-    return parse_sweep(data, source=str(path), base_overrides=base_overrides)
+    except RecursionError as exc:
+        raise SweepError(f"sweep file {path} nests arrays or tables too deeply to read; flatten it") from exc
+    return parse_sweep(data, source=str(path), base_overrides=base_overrides, report_all=report_all)

@@ -1,0 +1,630 @@
+"""Bad input to the storage layer: crafted checkpoints, devices, NaN weights, huge batches, leftover temporary
+files, ill-typed result rows, killed parents and SIGTERM (local and Ray backends)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+import warnings
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+import safetensors.torch
+import torch
+
+from aicbf_torch.atomic import STALE_AFTER_S, atomic_write_bytes, temp_name, temp_target
+from aicbf_torch.checkpoints import load_observer, read_checkpoint_info, read_container, save_observer
+from aicbf_torch.checkpoints.format import available_memory_bytes, metadata_digest
+from aicbf_torch.exceptions import CheckpointError, ConfigError, Interrupted
+from aicbf_torch.observers import POSITIONS_C, LawConfig, ObserverConfig
+from aicbf_torch.sweeps import ResultStore, parse_sweep, read_rows, run_sweep
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def _quiet_output_warning():
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*(output|column rank|measured|hides).*")
+        yield
+
+
+def make_bank(network: str = "linear_in_w", B: int = 1, N: int = 1, **options):
+    cfg = ObserverConfig(C=[r[:] for r in POSITIONS_C], network=network, **options)
+    bank = cfg.build(B, N)
+    with torch.no_grad():
+        for p in bank.approximator.parameters():
+            p.add_(0.1)
+    return bank
+
+
+def checkpoint(path: Path, network: str = "linear_in_w", **options) -> Path:
+    options = options or ({"width": 3} if network == "linear_in_w" else {"width": 3, "depth": 1})
+    return save_observer(make_bank(network, **options), path, law_config=LawConfig(), provenance={"scenario": "unit"})
+
+
+def reseal(src: Path, dst: Path, edit) -> Path:
+    """``src`` rewritten to ``dst`` with ``edit(sections, tensors)`` applied and the metadata checksum redone."""
+    tensors, metadata = read_container(src, allow_nonfinite=True)
+    sections = {k: (json.loads(v) if k not in ("format", "format_version", "metadata_sha256") else v)
+                for k, v in metadata.items()}
+    edit(sections, tensors)
+    if "checksums" in sections:
+        from aicbf_torch.checkpoints import tensor_sha256
+
+        sections["checksums"] = {k: tensor_sha256(t) for k, t in tensors.items()}
+    out = {k: (v if isinstance(v, str) else json.dumps(v)) for k, v in sections.items()}
+    out["metadata_sha256"] = metadata_digest(out)
+    dst.write_bytes(safetensors.torch.save(tensors, metadata=out))
+    return dst
+
+
+def rewrite_header(src: Path, dst: Path, edit) -> Path:
+    """``src`` with its raw safetensors header (JSON) changed by ``edit(header)``; the payload is kept."""
+    data = src.read_bytes()
+    (n,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8 : 8 + n])
+    edit(header)
+    raw = json.dumps(header).encode()
+    dst.write_bytes(struct.pack("<Q", len(raw)) + raw + data[8 + n :])
+    return dst
+
+
+@contextmanager
+def memory_cap(extra_bytes: int = 3 * 2**30):
+    """Cap this process's address space (soft RLIMIT_AS) at its current size plus ``extra_bytes``."""
+    resource = pytest.importorskip("resource")
+    status = Path("/proc/self/status")
+    if not status.exists():
+        pytest.skip("needs /proc/self/status")
+    vm = next(int(line.split()[1]) * 1024 for line in status.read_text().splitlines() if line.startswith("VmSize:"))
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    cap = vm + extra_bytes
+    if hard != resource.RLIM_INFINITY:
+        cap = min(cap, hard)
+    resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+
+
+# -- checkpoints: sizes checked before anything is allocated ---------------------------------------------------
+def _arch(**entries):
+    return lambda s, t: s["architecture"].update(entries)
+
+
+@pytest.mark.parametrize(
+    "network, edit, named",
+    [
+        ("linear_in_w", _arch(width=1e9), r"architecture\.width = 1000000000"),
+        ("linear_in_w", _arch(width=10**9), r"architecture\.width = 1000000000"),
+        ("linear_in_w", _arch(width=float("inf")), r"architecture\.width = inf"),
+        ("linear_in_w", _arch(width=4), r"architecture\.width = 4 does not fit tensor 'approximator\.V'"),
+        ("mlp", _arch(width=1e9), r"architecture\.width = 1000000000"),
+        ("mlp", _arch(depth=10**6), r"architecture\.depth = 1000000"),
+        ("mlp", _arch(depth=3), r"architecture\.depth = 3 but the file stores 2 weight layers"),
+        ("linear_in_w", _arch(width="wide"), r"architecture\.width = 'wide'"),
+        ("linear_in_w", _arch(activation=[1, 2]), r"cannot be rebuilt"),
+    ],
+)
+def test_crafted_architecture_sizes_are_refused_before_allocating(tmp_path, network, edit, named):
+    bad = reseal(checkpoint(tmp_path / "good.safetensors", network), tmp_path / "crafted.safetensors", edit)
+    started = time.perf_counter()
+    with memory_cap(), pytest.raises(CheckpointError, match=named) as err:
+        load_observer(bad)
+    assert "crafted.safetensors" in str(err.value)
+    assert time.perf_counter() - started < 5
+
+
+def _entry(name: str, **changes):
+    def edit(header):
+        header[name].update(changes)
+    return edit
+
+
+@pytest.mark.parametrize(
+    "edit, named",
+    [
+        (_entry("approximator.W", shape=[1, 1, 10**9, 4]), r"tensor 'approximator\.W'.*shape"),
+        (_entry("approximator.W", shape=[1, 1, 2**62, 2**62]), r"tensor 'approximator\.W'.*shape"),
+        (_entry("approximator.W", shape=[-1, 4]), r"tensor 'approximator\.W'.*shape"),
+        (_entry("approximator.W", shape=[1] * 40), r"tensor 'approximator\.W'.*at most 16"),
+        (_entry("approximator.W", data_offsets=[0, 10**12]), r"tensor 'approximator\.W'.*data range"),
+        (_entry("approximator.W", dtype="F128"), r"tensor 'approximator\.W'.*unknown dtype"),
+        (_entry("approximator.W", dtype="F32"), r"tensor 'approximator\.W'.*F32"),
+        (lambda h: h.update(extra={"dtype": "F64", "shape": [10**8], "data_offsets": [0, 8 * 10**8]}),
+         r"tensor 'extra'"),
+        (lambda h: h.update(extra=[1, 2]), r"tensor 'extra' in the file header is not an object"),
+    ],
+)
+def test_header_shapes_must_match_the_payload(tmp_path, edit, named):
+    bad = rewrite_header(checkpoint(tmp_path / "good.safetensors"), tmp_path / "crafted.safetensors", edit)
+    with memory_cap(), pytest.raises(CheckpointError, match=named) as err:
+        read_checkpoint_info(bad)
+    assert "crafted.safetensors" in str(err.value)
+
+
+@pytest.mark.parametrize("batch", [10**10, 10**15])
+def test_a_batch_that_cannot_fit_in_memory_is_refused(tmp_path, batch):
+    path = checkpoint(tmp_path / "obs.safetensors")
+    with pytest.raises(ConfigError) as err:
+        load_observer(path, batch=batch)
+    text = str(err.value)
+    assert f"batch={batch}" in text and "needs about" in text and "smaller batch" in text
+    assert not isinstance(err.value, (MemoryError, RuntimeError))
+    assert available_memory_bytes() is not None
+
+
+@pytest.mark.parametrize("batch", [0, -3, 1.5, "8", True, float("nan"), float("inf")])
+def test_bad_batch_values_are_config_errors(tmp_path, batch):
+    path = checkpoint(tmp_path / "obs.safetensors")
+    with pytest.raises(ConfigError, match="batch must be a positive integer"):
+        load_observer(path, batch=batch)
+
+
+def test_a_fitting_batch_still_loads(tmp_path):
+    bank, info = load_observer(checkpoint(tmp_path / "obs.safetensors"), batch=64)
+    assert bank.batch == 64 and info.batch == 1
+
+
+def _fifo(tmp_path: Path) -> Path:
+    if not hasattr(os, "mkfifo"):
+        pytest.skip("no named pipes on this platform")
+    path = tmp_path / "pipe.safetensors"
+    os.mkfifo(path)
+    return path
+
+
+@pytest.mark.parametrize(
+    "make, kind",
+    [
+        (lambda tmp: Path("/dev/zero"), "character device"),
+        (lambda tmp: Path("/dev/urandom"), "character device"),
+        (_fifo, "pipe"),
+        (lambda tmp: tmp, "directory"),
+    ],
+)
+def test_only_regular_files_are_read(tmp_path, make, kind):
+    path = make(tmp_path)
+    if not path.exists():
+        pytest.skip(f"{path} does not exist here")
+    started = time.perf_counter()
+    for load in (load_observer, read_checkpoint_info):
+        with pytest.raises(CheckpointError, match=kind) as err:
+            load(path)
+        assert str(path) in str(err.value)
+    assert time.perf_counter() - started < 5
+
+
+def test_warm_start_from_a_device_is_refused(tmp_path):
+    from aicbf_torch.checkpoints import warm_start_bank
+    from aicbf_torch.scenarios import get_scenario
+
+    with pytest.raises(CheckpointError, match="/dev/zero.*not a regular file"):
+        warm_start_bank(get_scenario("paper", T=0.05), "/dev/zero")
+
+
+@pytest.mark.parametrize(
+    "tensor, value, kind",
+    [
+        ("approximator.W", float("nan"), "NaN"),
+        ("approximator.W", float("inf"), "Inf"),
+        ("approximator.W", float("-inf"), "Inf"),
+        ("zhat", float("nan"), "NaN"),
+        ("approximator.V", float("nan"), "NaN"),
+    ],
+)
+def test_non_finite_weights_are_refused_at_load(tmp_path, tensor, value, kind):
+    bank = make_bank(width=3)
+    with torch.no_grad():
+        bank.state_dict()[tensor].view(-1)[0] = value
+    path = tmp_path / "diverged.safetensors"
+    with pytest.warns(RuntimeWarning, match="NaN or Inf"):
+        save_observer(bank, path)
+    for load in (load_observer, read_checkpoint_info):
+        with pytest.raises(CheckpointError, match=rf"diverged\.safetensors.*tensor '{tensor}' holds {kind}"):
+            load(path)
+    tensors, _ = read_container(path, allow_nonfinite=True)  # still inspectable on request
+    assert not bool(torch.isfinite(tensors[tensor]).all())
+
+
+# -- leftover temporary files of killed saves --------------------------------------------------------------------
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def _named(target: str, pid: int, host: str | None = None) -> str:
+    name = temp_name(target)
+    parts = name.split(".")  # '', target..., 'atomic', host, pid, token, 'tmp'
+    parts[-3] = str(pid)
+    if host is not None:
+        parts[-4] = host
+    return ".".join(parts)
+
+
+@pytest.mark.parametrize(
+    "name, age_s, removed",
+    [
+        (lambda: _named("obs.safetensors", _dead_pid()), 0, True),
+        (lambda: _named("obs.safetensors", os.getpid()), 0, False),
+        (lambda: _named("obs.safetensors", os.getppid()), 0, False),
+        (lambda: _named("obs.safetensors", os.getpid()), STALE_AFTER_S + 60, True),
+        (lambda: _named("obs.safetensors", _dead_pid(), host="0badc0de"), 0, False),
+        (lambda: _named("obs.safetensors", _dead_pid(), host="0badc0de"), STALE_AFTER_S + 60, True),
+        (lambda: ".obs.safetensors.0123456789ab.tmp", 0, False),
+        (lambda: ".obs.safetensors.0123456789ab.tmp", STALE_AFTER_S + 60, True),
+        (lambda: _named("other.safetensors", _dead_pid()), 0, False),
+        (lambda: _named("other.safetensors", _dead_pid()), STALE_AFTER_S + 60, False),
+        (lambda: ".obs.safetensors.tmp", 0, False),
+        (lambda: ".obs.safetensors.tmp", STALE_AFTER_S + 60, True),
+        (lambda: ".obs.safetensors.notes.tmp", STALE_AFTER_S + 60, False),
+    ],
+)
+def test_a_later_save_removes_only_stale_temporary_files(tmp_path, name, age_s, removed):
+    leftover = tmp_path / name()
+    leftover.write_bytes(b"half a checkpoint")
+    if age_s:
+        old = time.time() - age_s
+        os.utime(leftover, (old, old))
+    save_observer(make_bank(width=3), tmp_path / "obs.safetensors")
+    assert leftover.exists() is not removed
+    assert read_checkpoint_info(tmp_path / "obs.safetensors").architecture["width"] == 3
+
+
+@pytest.mark.parametrize(
+    "name, target",
+    [
+        (temp_name("results.csv"), "results.csv"),
+        (".sweep.json.tmp", "sweep.json"),
+        (".obs.safetensors.0123456789ab.tmp", "obs.safetensors"),
+        ("results.csv", None),
+        (".results.lock", None),
+    ],
+)
+def test_temporary_files_name_their_target(name, target):
+    assert temp_target(name) == target
+
+
+def test_a_killed_save_leaves_a_temp_file_the_next_save_removes(tmp_path):
+    target = tmp_path / "data.bin"
+    code = (
+        "import os, sys\n"
+        "from aicbf_torch import atomic\n"
+        "def stop(path, dst):\n"
+        "    os.kill(os.getpid(), 9)\n"
+        "atomic.os.replace = stop\n"
+        f"atomic.atomic_write_bytes({str(target)!r}, b'new' * 1000)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    left = [p.name for p in tmp_path.iterdir()]
+    assert len(left) == 1 and left[0].startswith(".data.bin.atomic.") and left[0].endswith(".tmp")
+    atomic_write_bytes(target, b"fresh")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data.bin"]
+    assert target.read_bytes() == b"fresh"
+
+
+# -- results.jsonl rows of the wrong types ------------------------------------------------------------------------
+GOOD = {"run_id": "good", "index": 0, "status": "ok", "params": {"seed": 0}, "metrics": {"est_error_rms": 0.1}}
+
+
+@pytest.mark.parametrize(
+    "bad, reason",
+    [
+        ({**GOOD, "run_id": "b", "metrics": "garbage"}, "'metrics' is a string"),
+        ({**GOOD, "run_id": ["a", "list"]}, "run_id is a list"),
+        ({**GOOD, "run_id": 7}, "run_id is an integer"),
+        ({**GOOD, "run_id": ""}, "run_id is a string"),
+        ({k: v for k, v in GOOD.items() if k != "run_id"}, "no run_id"),
+        ({**GOOD, "run_id": "b", "params": [1, 2]}, "'params' is a list"),
+        ({**GOOD, "run_id": "b", "index": "3"}, "'index' is a string"),
+        ({**GOOD, "run_id": "b", "index": True}, "'index' is a boolean"),
+        ({**GOOD, "run_id": "b", "status": 5}, "'status' is an integer"),
+        ({**GOOD, "run_id": "b", "status": "maybe"}, "status is 'maybe'"),
+        ({**GOOD, "run_id": "b", "timing": 3.5}, "'timing' is a number"),
+        ({**GOOD, "run_id": "b", "warnings": "w"}, "'warnings' is a string"),
+        ([GOOD], "not a JSON object"),
+        (42, "not a JSON object"),
+        (None, "not a JSON object"),
+        ("text", "not a JSON object"),
+    ],
+)
+def test_ill_typed_rows_are_skipped_with_a_warning(tmp_path, bad, reason):
+    path = tmp_path / "results.jsonl"
+    lines = [json.dumps(GOOD), json.dumps(bad), json.dumps({**GOOD, "run_id": "after"})]
+    path.write_text("\n".join(lines) + "\n")
+    before = path.read_bytes()
+    store = ResultStore(tmp_path)
+    with pytest.warns(UserWarning, match=r"results\.jsonl: line 2 is not a valid result row") as record:
+        rows = store.open()
+    store.close()
+    assert reason in str(record[0].message)
+    assert [r["run_id"] for r in rows] == ["good", "after"]
+    assert path.read_bytes() == before  # nothing the user saved is dropped from the file
+
+
+def test_a_sweep_resumes_over_an_ill_typed_row_and_redoes_that_run(tmp_path):
+    sweep = parse_sweep({"sweep": {"scenario": "paper", "seeds": [0], "tensorboard": False}, "base": {"T": 0.1},
+                         "axes": {"activation": ["tanh"]}})
+    run = sweep.runs[0]
+    (tmp_path / "results.jsonl").write_text(
+        json.dumps({"run_id": run.run_id, "status": "ok", "metrics": "garbage", "params": run.params}) + "\n"
+        + json.dumps({"run_id": ["not", "a", "string"]}) + "\n"
+    )
+    with pytest.warns(UserWarning) as record:
+        outcome = run_sweep(sweep, tmp_path, workers=1, progress=False)
+    messages = [str(w.message) for w in record]
+    assert any("line 1 is not a valid result row" in m and "'metrics' is a string" in m for m in messages)
+    assert any("line 2 is not a valid result row" in m and "run_id is a list" in m for m in messages)
+    assert (outcome.ran, outcome.skipped, outcome.failed) == (1, 0, 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rows = read_rows(tmp_path)
+    assert len(rows) == 1 and isinstance(rows[0]["metrics"], dict)
+    assert len((tmp_path / "results.jsonl").read_text().splitlines()) == 3
+
+
+def test_a_montecarlo_resumes_over_rows_lacking_metrics(tmp_path):
+    from aicbf_torch.montecarlo import read_results, run_montecarlo
+
+    first = run_montecarlo("random-2", [1, 2], ["none"], tmp_path, T=0.2)
+    path = tmp_path / "results.jsonl"
+    lines = path.read_text().splitlines()
+    broken = json.loads(lines[0])
+    del broken["metrics"]["collisions"]
+    path.write_text("\n".join([json.dumps(broken), lines[1], json.dumps({**broken, "metrics": "garbage"})]) + "\n")
+    with pytest.warns(UserWarning) as record:
+        again = run_montecarlo("random-2", [1, 2], ["none"], tmp_path, T=0.2)
+    messages = [str(w.message) for w in record]
+    assert any("line 1 is not a valid result row" in m and "lack 'collisions'" in m for m in messages)
+    assert any("line 3 is not a valid result row" in m for m in messages)
+    assert sorted(r["seed"] for r in again) == sorted(r["seed"] for r in first) == [1, 2]
+    with pytest.warns(UserWarning) as record:
+        assert len(read_results(path)) == 2
+    assert "line 1" in str(record[0].message) and "lack 'collisions'" in str(record[0].message)
+
+
+# -- workers die with their parent, SIGTERM stops cleanly ------------------------------------------------------------
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            fields = stat[stat.rindex(")") + 2 :].split()
+            if int(fields[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+def _descendants(pid: int) -> set[int]:
+    found, todo = set(), [pid]
+    while todo:
+        for child in _children(todo.pop()):
+            if child not in found:
+                found.add(child)
+                todo.append(child)
+    return found
+
+
+def _running(pid: int) -> bool:
+    """Whether ``pid`` exists and is no zombie."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2 :].split()[0] not in ("Z", "X")
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _ignores_sigint(pid: int) -> bool:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    mask = next((int(line.split()[1], 16) for line in status.splitlines() if line.startswith("SigIgn:")), 0)
+    return bool(mask & (1 << (signal.SIGINT - 1)))
+
+
+def _kill_all(pids) -> None:
+    for pid in pids:
+        if _running(pid):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+
+
+needs_proc = pytest.mark.skipif(not Path("/proc/self/stat").exists() or os.name != "posix",
+                                reason="needs Linux /proc and POSIX signals")
+
+
+@needs_proc
+def test_workers_die_within_seconds_when_the_ablate_parent_is_killed(tmp_path):
+    sweep_file = tmp_path / "sweep.toml"
+    sweep_file.write_text('[sweep]\nscenario = "paper"\nseeds = [0]\ntensorboard = false\n[base]\nT = 600.0\n'
+                          '[axes]\nactivation = ["tanh", "sin"]\n')
+    cmd = [sys.executable, "-m", "aicbf_torch.sweeps", str(sweep_file), "--out", str(tmp_path / "out"),
+           "--workers", "2", "--quiet"]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=dict(os.environ, PYTHONWARNINGS="ignore"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None:
+            workers = [p for p in _children(proc.pid) if "resource_tracker" not in _cmdline(p)
+                       and "multiprocessing" in _cmdline(p)]
+            if len(workers) == 2:
+                break
+            time.sleep(0.1)
+        assert len(workers) == 2, f"the sweep did not start 2 workers (exit {proc.poll()})"
+        while time.monotonic() < deadline and not all(_ignores_sigint(p) for p in workers):
+            time.sleep(0.1)  # the pool initializer ignores SIGINT last: then the workers are armed and running
+        assert all(_running(p) and _ignores_sigint(p) for p in workers)
+        time.sleep(1.0)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and any(_running(p) for p in workers):
+            time.sleep(0.1)
+        survivors = [p for p in workers if _running(p)]
+        assert not survivors, f"workers {survivors} outlived their killed parent"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        _kill_all(workers)
+
+
+@needs_proc
+def test_the_watchdog_alone_ends_a_worker_whose_parent_was_killed(tmp_path):
+    """Without the Linux death signal (as on other platforms) the watchdog thread still ends the worker."""
+    armed = tmp_path / "armed"
+    child = (
+        "import os, sys, time\n"
+        "from aicbf_torch.sweeps import runner\n"
+        "runner.sys = type('S', (), {'platform': 'elsewhere'})\n"
+        "runner.die_with_parent(os.getppid(), poll_s=0.2)\n"
+        f"open({str(armed)!r}, 'w').close()\n"
+        "time.sleep(120)\n"
+    )
+    parent = ("import subprocess, sys, time\n"
+              f"p = subprocess.Popen([sys.executable, '-c', {child!r}])\n"
+              "print(p.pid, flush=True)\n"
+              "time.sleep(120)\n")
+    proc = subprocess.Popen([sys.executable, "-c", parent], cwd=REPO, stdout=subprocess.PIPE, text=True)
+    worker = None
+    try:
+        worker = int(proc.stdout.readline())
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not armed.exists():
+            time.sleep(0.05)
+        assert armed.exists() and _running(worker)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 3
+        while time.monotonic() < deadline and _running(worker):
+            time.sleep(0.05)
+        assert not _running(worker), "the worker outlived its killed parent"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        if worker is not None:
+            _kill_all([worker])
+
+
+def _wait_for_rows(proc: subprocess.Popen, results: Path, n: int, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        if results.exists() and results.read_bytes().count(b"\n") >= n:
+            return
+        time.sleep(0.05)
+    out, err = proc.communicate(timeout=30) if proc.poll() is not None else ("", "")
+    raise AssertionError(f"no {n} row(s) before the deadline (exit {proc.poll()}): {err[-2000:]}")
+
+
+def _montecarlo_sigterm(tmp_path: Path, backend: str, workers: int, timeout: float) -> None:
+    out = tmp_path / "mc"
+    cmd = [sys.executable, "-m", "aicbf_torch.cli", "montecarlo", "random-2", "--seeds", "0:8", "--modes", "none",
+           "--T", "6", "--chunk", "1", "--workers", str(workers), "--backend", backend, "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=dict(os.environ, PYTHONWARNINGS="ignore"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    helpers: set[int] = set()
+    try:
+        _wait_for_rows(proc, out / "results.jsonl", 1, timeout)
+        helpers = _descendants(proc.pid)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
+        assert "unexpected system state" not in err
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rows = read_rows(out / "results.jsonl")
+        assert 1 <= len(rows) < 8
+        doc = json.loads((out / "montecarlo.json").read_text())
+        assert doc["modes"]["none"]["scenarios"] == len(rows)
+        assert "stopped by signal 15" in doc["command"]
+        assert (out / "montecarlo.md").exists() and (out / "montecarlo.png").exists()
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and any(_running(p) for p in helpers):
+            time.sleep(0.2)
+        lingering = {p: _cmdline(p)[:80] for p in helpers if _running(p)}
+        assert not lingering, f"processes outlived the stopped Monte Carlo: {lingering}"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        _kill_all(helpers)
+
+
+@needs_proc
+@pytest.mark.parametrize("workers", [1, 2])
+def test_sigterm_stops_a_local_montecarlo_with_exit_143_and_reports(tmp_path, workers):
+    _montecarlo_sigterm(tmp_path, "local", workers, timeout=60)
+
+
+@needs_proc
+@pytest.mark.slow
+def test_sigterm_stops_a_ray_montecarlo_with_exit_143_reports_and_no_ray_processes(tmp_path):
+    pytest.importorskip("ray", reason="the Ray backend needs the extra: pip install -e .[ray]")
+    _montecarlo_sigterm(tmp_path, "ray", 2, timeout=120)
+
+
+@needs_proc
+@pytest.mark.parametrize("backend", ["local", pytest.param("ray", marks=pytest.mark.slow)])
+def test_sigterm_stops_a_sweep_with_exit_143_and_reports(tmp_path, backend):
+    if backend == "ray":
+        pytest.importorskip("ray", reason="the Ray backend needs the extra: pip install -e .[ray]")
+    sweep_file = tmp_path / "sweep.toml"
+    sweep_file.write_text('[sweep]\nscenario = "paper"\nseeds = [0, 1, 2, 3]\ntensorboard = false\n[base]\nT = 3.0\n'
+                          '[axes]\nactivation = ["tanh", "sin"]\n')
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "aicbf_torch.sweeps", str(sweep_file), "--out", str(out), "--workers", "2",
+           "--backend", backend, "--quiet"]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=dict(os.environ, PYTHONWARNINGS="ignore"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    helpers: set[int] = set()
+    try:
+        _wait_for_rows(proc, out / "results.jsonl", 1, 120)
+        helpers = _descendants(proc.pid)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
+        assert "run the same command again to resume" in err and "unexpected system state" not in err
+        rows = read_rows(out / "results.jsonl")
+        assert 1 <= len(rows) < 8
+        assert len((out / "results.csv").read_text().splitlines()) == len(rows) + 1
+        assert (out / "summary.md").exists()
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and any(_running(p) for p in helpers):
+            time.sleep(0.2)
+        lingering = {p: _cmdline(p)[:80] for p in helpers if _running(p)}
+        assert not lingering, f"processes outlived the stopped sweep: {lingering}"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        _kill_all(helpers)
+
+
+def test_interrupted_is_no_exception_and_exits_128_plus_signal():
+    stop = Interrupted(signal.SIGTERM, rows=[{"run_id": "a"}])
+    assert not isinstance(stop, Exception) and isinstance(stop, SystemExit)
+    assert stop.code == 143 and stop.signum == signal.SIGTERM and stop.rows == [{"run_id": "a"}]
+    assert "resume" in str(stop)
+    assert math.isfinite(float(stop.code))
