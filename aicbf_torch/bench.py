@@ -201,6 +201,7 @@ def _stages(cfg: ScenarioConfig, repeats: int, breakdown: bool = False, **parts:
     """Eager and compiled per-step costs of ``cfg``; the compiled one's compile time (cold, in this process)."""
     out = {"eager": measure(cfg.replace(compile=False), repeats, breakdown, **parts)}
     before = sum(compiling.compile_seconds().values())
+    failed_before = compiling.compile_failures()
     compiled_cfg = cfg.replace(compile=True)
     t0 = time.perf_counter()
     _run_once(compiled_cfg.replace(T=5 * cfg.dt), **parts)
@@ -212,7 +213,7 @@ def _stages(cfg: ScenarioConfig, repeats: int, breakdown: bool = False, **parts:
     out["compiled"]["compile_s"] = sum(compiling.compile_seconds().values()) - before
     out["compiled"]["first_short_run_s"] = first_run_s
     out["compiled"]["second_short_run_s"] = second_run_s
-    failed = {c.name: c.failed for c in compiling._COMPILED.values() if c.failed}
+    failed = {k: v for k, v in compiling.compile_failures().items() if k not in failed_before}
     if failed:
         out["compiled"]["fell_back_to_eager"] = failed
     out["best"] = min(out["eager"]["step_us"], out["compiled"]["step_us"])
@@ -253,7 +254,8 @@ def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0, 
         B = 1024
         cfgb = base.replace(T=steps(20) * dt, batch=B, batch_jitter=0.05).with_overrides({"controller.solver": "auto"})
         b1024 = _stages(cfgb, repeats)
-        out["b1024"] = {**b1024, "per_scenario_us": b1024["best"] / B, "solver": "torch_batched"}
+        solver = closed_loop.build_simulation(cfgb.replace(T=cfgb.dt)).controller.qp.backend(B)
+        out["b1024"] = {**b1024, "per_scenario_us": b1024["best"] / B, "solver": solver}
         cfgn = get_scenario("random-64", seed=0).replace(T=steps(200) * dt)
         out["n64"] = _stages(cfgn, repeats)
         mlp = base.with_overrides({"observer.network": "mlp"}).replace(T=steps(200) * dt)

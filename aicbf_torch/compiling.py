@@ -44,23 +44,37 @@ def _plain(value: object, depth: int = 0) -> object:
     if isinstance(value, (list, tuple)):
         return [_plain(v, depth + 1) for v in value]
     if isinstance(value, dict):
-        return {str(k): _plain(v, depth + 1) for k, v in value.items()}
+        return [[_plain(k, depth + 1), _plain(v, depth + 1)] for k, v in value.items()]
     if isinstance(value, torch.Tensor):
         return ["tensor", list(value.shape), str(value.dtype)]
     if isinstance(value, nn.Module):
         return ["module", type(value).__qualname__]
-    if isinstance(value, type) or callable(value) and not hasattr(value, "__dict__") or hasattr(value, "__code__"):
+    if hasattr(value, "__code__"):  # a function: its name, defaults and closure (a factory's closures differ there)
+        cells = [_plain(c.cell_contents, depth + 1) if depth < 3 else None for c in (value.__closure__ or ())
+                 if _filled(c)]
+        return [value.__qualname__, _plain(value.__defaults__, depth + 1), cells]
+    if isinstance(value, type) or callable(value) and not hasattr(value, "__dict__"):
         return getattr(value, "__qualname__", type(value).__qualname__)
     attrs = getattr(value, "__dict__", None)
     if attrs is None or depth >= 3:
         return type(value).__qualname__
-    return [type(value).__qualname__, {k: _plain(v, depth + 1) for k, v in attrs.items() if not k.startswith("_")}]
+    skip = ("state", "param_groups") if isinstance(value, torch.optim.Optimizer) or "param_groups" in attrs else ()
+    return [type(value).__qualname__,
+            {k: _plain(v, depth + 1) for k, v in attrs.items() if not k.startswith("_") and k not in skip}]
+
+
+def _filled(cell: object) -> bool:
+    try:
+        cell.cell_contents  # noqa: B018
+    except ValueError:
+        return False
+    return True
 
 
 def structure_key(module: nn.Module) -> str:
-    """What a compiled ``module.forward`` depends on beyond its tensors' values: every submodule's class
-    and plain settings (numbers, strings, flags, functions by identity) and every tensor's shape, dtype,
-    device and layout."""
+    """A grouping key of ``module``'s structure: every submodule's class and plain settings (numbers,
+    strings, flags, functions by name, defaults and closure) and every tensor's shape, dtype, device and
+    layout. Modules of one key share one compiled function (one code object for dynamo)."""
 
     def settings(m: nn.Module) -> dict:
         return {k: _plain(v) for k, v in vars(m).items() if not k.startswith("_") and k != "training"}
@@ -97,19 +111,30 @@ class CompiledForward:
     def __call__(self, module: nn.Module, *args: object) -> object:
         if self.failed is not None:
             return module(*args)
-        if self.compile_s is not None:
-            return self._fn(module, *args)
-        started = time.perf_counter()
+        started = time.perf_counter() if self.compile_s is None else 0.0
         try:
             out = self._fn(module, *args)
-        except Exception as exc:  # noqa: BLE001 - a compiler failure of any kind falls back to eager
+        except _COMPILER_ERRORS as exc:
+            # run eagerly: an error there is the module's own (raised as such); otherwise the compiler failed
+            out = module(*args)
             first = str(exc).splitlines()[0] if str(exc) else ""
             self.failed = f"{type(exc).__name__}: {first}"
             warnings.warn(f"torch.compile failed on {self.name} ({self.failed}); running it eagerly (the same "
                           "results, slower)", RuntimeWarning, stacklevel=3)
-            return module(*args)
-        self.compile_s = time.perf_counter() - started
+            return out
+        if self.compile_s is None:
+            self.compile_s = time.perf_counter() - started
         return out
+
+
+_COMPILER_ERRORS: tuple[type[BaseException], ...] = (torch._dynamo.exc.TorchDynamoException,
+                                                     torch._dynamo.exc.FailOnRecompileLimitHit)
+try:
+    from torch._inductor.exc import InductorError
+
+    _COMPILER_ERRORS += (InductorError,)
+except ImportError:  # pragma: no cover - older torch
+    pass
 
 
 _COMPILED: dict[str, CompiledForward] = {}
@@ -117,9 +142,7 @@ _COMPILED: dict[str, CompiledForward] = {}
 
 def compiled(module: nn.Module) -> Callable[..., object]:
     """``module``'s forward, compiled once per structure in this process and shared by every module of
-    that structure (a second run of a scenario pays no compile).
-
-    """
+    that structure (a second run of a scenario pays no compile)."""
     key = structure_key(module)
     step = _COMPILED.get(key)
     if step is None:

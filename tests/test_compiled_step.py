@@ -20,10 +20,11 @@ def _max_diff(a, b):
                for k in ("x", "z", "zhat", "u", "h_est"))
 
 
-def _assert_compiled():
-    failed = {c.name: c.failed for c in compiling._COMPILED.values() if c.failed}
+def _assert_compiled(*names):
+    failed = compiling.compile_failures()
     assert not failed, f"fell back to eager: {failed}"
-    assert any(c.compile_s is not None for c in compiling._COMPILED.values())
+    built = {c.name for c in compiling._COMPILED.values() if c.compile_s is not None}
+    assert set(names or ("ControlHalf", "Plant")) <= built, built
 
 
 def test_plant_step_is_the_joint_field_integrated():
@@ -48,16 +49,17 @@ def test_plant_step_is_the_joint_field_integrated():
         got = plant(x, z, zhat, u, t, k1[1], k1[2])
         h = cfg.dt / 2
         s0 = (x, z, zhat)
-        k2 = field(t + h, tuple(a + h * b for a, b in zip(s0, k1)))
-        k3 = field(t + h, tuple(a + h * b for a, b in zip(s0, k2)))
-        k4 = field(t + cfg.dt, tuple(a + cfg.dt * b for a, b in zip(s0, k3)))
-        expected = tuple(a + cfg.dt / 6 * (p + 2 * q + 2 * r + w) for a, p, q, r, w in zip(s0, k1, k2, k3, k4))
-    for g, e in zip(got, expected):
+        k2 = field(t + h, tuple(a + h * b for a, b in zip(s0, k1, strict=True)))
+        k3 = field(t + h, tuple(a + h * b for a, b in zip(s0, k2, strict=True)))
+        k4 = field(t + cfg.dt, tuple(a + cfg.dt * b for a, b in zip(s0, k3, strict=True)))
+        stages = zip(s0, k1, k2, k3, k4, strict=True)
+        expected = tuple(a + cfg.dt / 6 * (p + 2 * q + 2 * r + w) for a, p, q, r, w in stages)
+    for g, e in zip(got, expected, strict=True):
         torch.testing.assert_close(g, e, atol=1e-12, rtol=1e-12)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["aicbf", "oracle"])
+@pytest.mark.parametrize("mode", ["aicbf", "oracle", "cbf"])
 def test_compiled_run_equals_eager_and_compiles_once(mode):
     cfg = get_scenario("paper/full-output", T=0.6).replace(mode=mode)
     eager = simulate(cfg)
@@ -108,3 +110,67 @@ def test_direct_law_step_equals_hooked_step():
     hooked = sim.run()
     for name, value in plain.record.tensors().items():
         torch.testing.assert_close(value, hooked.record.tensors()[name], atol=0, rtol=0, equal_nan=True, msg=name)
+
+
+def test_user_law_with_super_and_state_runs_as_its_own_class():
+    """A law subclass calling super() and keeping state on self: every step reaches the law itself."""
+    from aicbf_torch.laws import PaperLaw
+
+    class CountingLaw(PaperLaw):
+        def evaluate(self, y, y_dot):
+            self.calls = getattr(self, "calls", 0) + 1
+            return super().evaluate(y, y_dot)
+
+    cfg = get_scenario("paper/full-output", T=0.05)
+    for compile_step in (False, True):
+        sim = cl.build_simulation(cfg.replace(compile=compile_step))
+        sim.law.__class__ = CountingLaw
+        sim.run()
+        assert sim.law.calls >= cfg.steps + 1, (compile_step, sim.law.calls)
+
+
+def test_an_old_extra_update_without_params_still_runs():
+    from aicbf_torch.laws import PaperLaw
+
+    class Leaky(PaperLaw):
+        def extra_update(self, y, mask):
+            for p in self.param_groups[0]["params"]:
+                p.mul_(0.999)
+
+    cfg = get_scenario("paper", T=0.05)
+    sim = cl.build_simulation(cfg)
+    with pytest.warns(DeprecationWarning, match="extra_update"):
+        law = Leaky(sim.bank, alpha=1.0, dt=cfg.dt)
+    sim.law = law
+    sim.run()
+
+
+def test_non_finite_drift_stops_the_run_naming_it():
+    from aicbf_torch.exceptions import MeasurementError
+
+    cfg = get_scenario("paper", T=0.05)
+    for mode in ("aicbf", "none"):
+        sim = cl.build_simulation(cfg.replace(mode=mode))
+        sim.controller.dynamics.f = lambda x: torch.full_like(x, float("nan"))
+        with pytest.raises(MeasurementError, match=r"f\(x\)"):
+            sim.run()
+
+
+def test_compiled_forwards_of_closures_with_other_values_stay_right():
+    """Modules differing only in a closure's value (a barrier factory's r_min, say): each gives its own
+    result, past dynamo's recompile limit of one function (8)."""
+    from torch import nn
+
+    class Scale(nn.Module):
+        def __init__(self, factor):
+            super().__init__()
+            self.register_buffer("w", torch.ones(3))
+            self.fn = (lambda f: (lambda x: x * f))(factor)
+
+        def forward(self, x):
+            return self.fn(x) * self.w
+
+    x = torch.ones(3)
+    for i in range(12):
+        assert torch.equal(compiling.compiled(Scale(float(i)))(x), x * i)
+    assert not compiling.compile_failures()

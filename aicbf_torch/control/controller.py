@@ -24,7 +24,6 @@ from ..barriers.lie import BarrierRows
 from ..barriers.margin import estimation_margin, estimation_margin_rate
 from ..barriers.robust import robust_position_rows
 from ..barriers.validation import check_all_finite, check_finite, check_shape, check_tensor
-from ..compiling import compiled
 from ..dynamics.base import ControlAffine
 from ..exceptions import ConfigError, MeasurementError, ShapeError
 from .clf import CLF, CLFS, CLFTerms
@@ -277,14 +276,6 @@ class SafetyController:
         itself (the simulator's control half) and then calls :meth:`solve`."""
         return RowsAndCLF(self.dynamics, self.barrier, self.class_k, self.clf)
 
-    def compile(self, enabled: bool = True) -> SafetyController:
-        """Evaluate the barrier rows and the CLF terms of :meth:`step` and :meth:`rows` through the compiled
-        :class:`RowsAndCLF` (one compile per structure and process, :func:`aicbf_torch.compiling.compiled`);
-        ``enabled=False`` returns to eager."""
-        module = self.rows_module()
-        self._rows_fn = compiled(module) if enabled else module
-        return self
-
     def solve(self, x: torch.Tensor, rows: BarrierRows, clf_terms: CLFTerms, u_nom: torch.Tensor) -> QPResult:
         """The QP of prepared rows, CLF terms and nominal inputs ``u_nom (B, m)`` (the simulator's call after
         its control half): the policy of :meth:`step` (non-finite rows, relaxation, fallback, counters)."""
@@ -304,8 +295,8 @@ class SafetyController:
         """Safe inputs for one control step, from the estimates and output errors.
 
         The margin ``|ytilde| / sqrt(gamma)`` and its rate ``ytilde . ytilde' / |ytilde|`` come from
-        ``ytilde`` and ``ytilde_dot``; the simulator instead passes every signal with its sampled or
-        exact derivatives through :meth:`step_signals`.
+        ``ytilde`` and ``ytilde_dot``; :meth:`step_signals` takes every signal with its sampled or exact
+        derivatives instead, and the simulator builds the rows itself and calls :meth:`solve`.
 
         Args:
             x: local states ``(B, n)``.
@@ -329,7 +320,7 @@ class SafetyController:
 
     def step_signals(self, x: torch.Tensor, signals: BarrierSignals, *, u_nom: torch.Tensor | None = None) -> QPResult:
         """Safe inputs for one control step from prepared :class:`~aicbf_torch.sim.signals.BarrierSignals`
-        (states, margins and their derivatives; the simulator's call). Shapes as in :meth:`step`."""
+        (states, margins and their derivatives). Shapes as in :meth:`step`."""
         s = signals
         x = x.detach()
         rows, clf_terms, _, _ = self._rows(x, s.zhat, s.zhat_dot, s.zhat_ddot, s.margin, s.margin_dot, s.margin_ddot)

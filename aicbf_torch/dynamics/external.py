@@ -66,6 +66,7 @@ class ExternalUAVs(AutonomousDynamics):
                 raise ConfigError(f"{name} must be >= 0")
             self.register_buffer(name, t)
         self._build_coefficients()
+        self.register_load_state_dict_post_hook(lambda module, keys: module._build_coefficients())
 
     @property
     def per_scenario(self) -> bool:
@@ -82,8 +83,8 @@ class ExternalUAVs(AutonomousDynamics):
         """Buffers ``M (..., N, 2, 2)``, ``kv_col``, ``drag_col (..., N, 1)`` built once from the gains.
 
         ``d @ M[i] = -kp_i d + swirl_i J d`` (``J d = [-d_y, d_x]``), so the linear part of the
-        acceleration is one batched product. The gains are fixed at construction: build a new
-        :class:`ExternalUAVs` to change them.
+        acceleration is one batched product. Built at construction and after ``load_state_dict``; after
+        changing a gain buffer in place, call this method again.
         """
         kp, swirl = self.kp, self.swirl
         shape = torch.broadcast_shapes(kp.shape, swirl.shape)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import functools
+import inspect
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -96,6 +98,7 @@ class ObserverLaw(torch.optim.Optimizer):
         super().__init__(params, dict(alpha=float(alpha), dt=float(dt), delta_th=float(delta_th),
                                       max_iters=int(max_iters)))
         self.bank = bank
+        self._extra_takes_params = _takes_params(self.extra_update)
         self.sigma = float(sigma)
         self.w_max = None if w_max is None else float(w_max)
         self._rates: torch.Tensor | None = None
@@ -111,7 +114,9 @@ class ObserverLaw(torch.optim.Optimizer):
 
     def extra_update(self, y: torch.Tensor, mask: torch.Tensor, params: list[torch.Tensor]) -> None:
         """Hook for terms beyond the gradient (e.g. e-modification): update ``params`` (the trainable
-        parameters, in place) for the agents of the ``(B, N)`` bool ``mask``."""
+        parameters, in place) for the agents of the ``(B, N)`` bool ``mask``, which may be all False (every
+        round of the inner loop runs). An override taking only ``(y, mask)`` still works (it then updates
+        ``self.param_groups[0]["params"]``) and is warned about once."""
 
     # -- step --------------------------------------------------------------------------------
     @torch.no_grad()
@@ -176,7 +181,10 @@ class ObserverLaw(torch.optim.Optimizer):
             mask = J > group["delta_th"]  # (B, N)
             grads = self.bank.approximator.vjp(zhat, dJ_dN)
             self._apply(params, grads, mask, rate)
-            self.extra_update(y, mask, params)
+            if self._extra_takes_params:
+                self.extra_update(y, mask, params)
+            else:
+                self.extra_update(y, mask)
             iterations = iterations + mask
             self._rates = None
             J_new, dJ_dN = self.evaluate(y, y_dot)
@@ -256,26 +264,59 @@ class ObserverLaw(torch.optim.Optimizer):
             p.addcmul_(m, g, value=-rate)
 
 
-_VIEWS: dict[type, type] = {}
+def _takes_params(method: Callable) -> bool:
+    """Whether an ``extra_update`` override takes ``params`` (warned once when it does not)."""
+    try:
+        names = list(inspect.signature(method).parameters)
+    except (TypeError, ValueError):
+        return True
+    if len(names) >= 3 or any(inspect.signature(method).parameters[n].kind == inspect.Parameter.VAR_POSITIONAL
+                              for n in names):
+        return True
+    warnings.warn("extra_update(y, mask) without params is deprecated: define extra_update(y, mask, params) and "
+                  "update params (in place); a compiled step cannot use this law's override", DeprecationWarning,
+                  stacklevel=4)
+    return False
+
+
+_VIEWS: dict[tuple, type] = {}
+
+
+def _law_functions(cls: type) -> dict[str, object]:
+    """The non-dunder attributes the law's classes define, below ``torch.optim.Optimizer``, by name."""
+    attrs: dict[str, object] = {}
+    for klass in reversed(cls.__mro__):
+        if klass is object or issubclass(torch.optim.Optimizer, klass):
+            continue
+        attrs.update({k: v for k, v in vars(klass).items() if not k.startswith("__")})
+    return attrs
+
+
+def viewable(law: ObserverLaw) -> bool:
+    """Whether :func:`law_view` can stand in for ``law``: no method of its classes calls ``super()`` (which
+    needs the law's own class)."""
+    for value in _law_functions(type(law)).values():
+        fn = getattr(value, "__func__", value)
+        fn = getattr(fn, "__wrapped__", fn)
+        code = getattr(fn, "__code__", None)
+        if code is not None and "__class__" in code.co_freevars:
+            return False
+    return True
 
 
 def law_view(law: ObserverLaw) -> object:
-    """The law's objective and update as a plain object (not a ``torch.optim.Optimizer``) sharing the law's
-    attributes: what a compiled step calls, so that the compiled graph serves every law of the class
-    (``torch.compile`` ties a graph to the identity of an optimizer it reads, not to a plain object's).
-
-    The view's :meth:`~ObserverLaw.update` is the law's own, updating the same parameters in place."""
+    """The law's methods on a plain object (not a ``torch.optim.Optimizer``) that shares the law's attributes
+    (the same ``__dict__``): what a compiled step calls, so that its graph serves every law of the class
+    (``torch.compile`` ties a graph to the identity of an optimizer it reads, not to a plain object's). Only
+    for laws that are :func:`viewable`; the view's :meth:`~ObserverLaw.update` is the law's own."""
     cls = type(law)
-    view_cls = _VIEWS.get(cls)
+    attrs = _law_functions(cls)
+    key = (cls, tuple((k, id(v)) for k, v in attrs.items()))
+    view_cls = _VIEWS.get(key)
     if view_cls is None:
-        attrs: dict[str, object] = {}
-        for klass in reversed(cls.__mro__):
-            if klass is object or issubclass(torch.optim.Optimizer, klass):
-                continue
-            attrs.update({k: v for k, v in vars(klass).items() if not k.startswith("__")})
-        view_cls = _VIEWS[cls] = type(f"{cls.__name__}View", (), attrs)
+        view_cls = _VIEWS[key] = type(f"{cls.__name__}View", (), dict(attrs))
     view = object.__new__(view_cls)
-    view.__dict__.update(law.__dict__)
+    view.__dict__ = law.__dict__
     return view
 
 

@@ -36,13 +36,23 @@ class Approximator(nn.Module):
         """Per-agent gradients ``(dN/dtheta)^T v`` for every parameter, ``zhat`` held fixed.
 
         ``v`` is ``(B, N, n)``; the result lists one tensor per parameter, shaped like it.
-        Autograd by default; linear-in-weights networks override it in closed form.
+        ``torch.func.vjp`` by default (plain autograd where a network's operations do not support it);
+        linear-in-weights networks override it in closed form.
         """
         params = {name: p.detach() for name, p in self.named_parameters() if p.requires_grad}
         zhat = zhat.detach()
-        _, pullback = torch.func.vjp(lambda theta: torch.func.functional_call(self, theta, (zhat,)), params)
-        (grads,) = pullback(v)
-        return list(grads.values())
+        try:
+            _, pullback = torch.func.vjp(lambda theta: torch.func.functional_call(self, theta, (zhat,)), params)
+            (grads,) = pullback(v)
+            return list(grads.values())
+        except RuntimeError:  # e.g. a torch.autograd.Function without setup_context: plain autograd instead
+            if torch.compiler.is_compiling():
+                raise
+        live = [p for p in self.parameters() if p.requires_grad]
+        with torch.enable_grad():
+            out = self(zhat)  # (B, N, n)
+            grads = torch.autograd.grad(out, live, grad_outputs=v, allow_unused=True)
+        return [torch.zeros_like(p) if g is None else g for p, g in zip(live, grads, strict=True)]
 
     def weight_norms(self) -> torch.Tensor:
         """Frobenius norm of each agent's trainable parameters, ``(B, N)``."""

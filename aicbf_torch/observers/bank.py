@@ -122,8 +122,8 @@ class ObserverBank(nn.Module):
         """``zhat' = A_c zhat + N_theta(zhat) + H y - A zref`` ``(B, N, n)``, a pure function of its inputs.
 
         ``params`` maps the approximator's parameter names to tensors that stand in for its own
-        (``torch.func.functional_call``): the closed loop's compiled step and the second-derivative
-        JVP pass the weights this way, so any network takes the same path.
+        (``torch.func.functional_call``): the second-derivative JVP passes the weights and their rates
+        this way, for any network.
         """
         n, p = self.state_dim, self.output_dim
         if params is None:

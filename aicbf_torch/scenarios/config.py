@@ -64,10 +64,11 @@ class ScenarioConfig:
     ``observer.seed`` draws the observers' random features.
     ``safety_radius`` is the true position distance below which the simulator counts a collision.
     ``batch`` runs that many copies; with ``batch_jitter > 0`` each copy's external starts are
-    shifted by seeded uniform noise of that size (copy 0 unshifted). ``compile`` integrates each step
-    with the ``torch.compile``-d :class:`~aicbf_torch.sim.step.Plant` (built once per structure in a
-    process; the same trajectories as eager to round-off). ``record_every`` keeps every k-th step in
-    the record (the summary's metrics still fold in every step).
+    shifted by seeded uniform noise of that size (copy 0 unshifted). ``compile`` runs the step's two
+    torch halves (:class:`~aicbf_torch.sim.step.ControlHalf`, :class:`~aicbf_torch.sim.step.Plant`)
+    through ``torch.compile`` (built once per structure in a process; the same trajectories as eager to
+    round-off). ``record_every`` keeps every k-th step in the record (the summary's metrics still fold
+    in every step).
     """
 
     name: str = "custom"

@@ -29,6 +29,7 @@ from ..barriers.class_k import make_class_k
 from ..barriers.library import make_barrier
 from ..barriers.lie import BarrierRows
 from ..barriers.margin import estimation_margin
+from ..barriers.validation import check_all_finite
 from ..compiling import compiled
 from ..control.clf import CLFTerms
 from ..control.controller import SafetyController
@@ -38,7 +39,7 @@ from ..control.rows import RowsAndCLF
 from ..dynamics.external import ExternalUAVs
 from ..dynamics.local import LOCAL_MODELS
 from ..exceptions import ConfigError, ShapeError
-from ..laws.base import ObserverLaw
+from ..laws.base import ObserverLaw, viewable
 from ..laws.derivatives import OutputDerivative
 from ..observers.bank import ObserverBank
 from ..resources import check_resources
@@ -235,8 +236,9 @@ class LoopParts:
         integrate: ``plant`` or its compiled forward.
         control: the control half (:class:`~aicbf_torch.sim.step.ControlHalf`) of the estimate and oracle
             modes, eager (``None`` in the robust modes).
-        control_steady: ``control`` or its compiled forward, used once the output derivative and the
-            margin's history exist (from the third sample; the first two run ``control`` eagerly).
+        control_steady: ``control`` or its compiled forward, used once the output derivative exists and,
+            where the signals read it, the margin's history (the first one or two samples run ``control``
+            eagerly).
         robust: the robust modes' :class:`~aicbf_torch.sim.robust.RobustSource` (else ``None``).
         uses_margin: whether the controller's rows read an estimation margin.
         error_entries: the state entries whose estimation error the barrier's margin covers (``None``: all).
@@ -280,7 +282,10 @@ def prepare(sim: Simulation) -> LoopParts:
                               nominal=controller.nominal, safety_barrier=sim.safety_barrier,
                               position_indices=list(local.position_indices), needs_rates=needs_rates,
                               optimizer_step=sim.law is not None and sim.law.has_hooks())
-    compile_control = cfg.compile and control is not None and not control.optimizer_step
+    compile_control = (cfg.compile and control is not None and not control.optimizer_step
+                       and (sim.law is None or (viewable(sim.law) and sim.law._extra_takes_params)))
+    if compile_control:
+        control.use_view()
     return LoopParts(
         plant=plant,
         integrate=compiled(plant) if cfg.compile else plant,
@@ -307,13 +312,21 @@ class StepTimer:
         return self
 
     def __enter__(self) -> None:
+        _sync()
         self._started = time.perf_counter()
 
     def __exit__(self, *exc: object) -> None:
+        _sync()
         self.totals[self._name] = self.totals.get(self._name, 0.0) + time.perf_counter() - self._started
 
     def on_qp(self, rows: BarrierRows, clf_terms: CLFTerms, u_nom: torch.Tensor, clf_rate: float) -> None:
         """Called with every step's QP inputs (estimate and oracle modes); a hook for subclasses."""
+
+
+def _sync() -> None:
+    """Wait for queued GPU work, so that a section's time is its own."""
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
 
 
 class _NoTimer:
@@ -352,6 +365,7 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
     bounds = (unbounded,) * 5
     no_margin = x.new_zeros(cfg.batch, cfg.n_agents)  # (B, N), read only
     history: tuple = (None, None)
+    needs_history = parts.control is not None and parts.control.signals.needs_history
     per_scenario_nonfinite = torch.zeros(cfg.batch, dtype=torch.long)
     started = time.perf_counter()
     t = 0.0
@@ -365,12 +379,13 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
             if y_dot is not None:
                 bank.check_finite("output derivative y_dot", y_dot)
         if robust is None:
-            steady = y_dot is not None and history[1] is not None
+            steady = y_dot is not None and (history[1] is not None or not needs_history)
             with section("control"):
                 out, history = (parts.control_steady if steady else parts.control)(x, z, z_dot, y, y_dot, tt,
                                                                                   history)
             with section("qp"):
-                rows, clf_terms, _, _ = RowsAndCLF.unpack(out["rows"])
+                rows, clf_terms, f, g = RowsAndCLF.unpack(out["rows"])
+                check_all_finite([("f(x)", f), ("g(x)", g)])
                 result = controller.solve(x, rows, clf_terms, out["u_nom"])
             if timer is not None:
                 timer.on_qp(rows, clf_terms, out["u_nom"], controller.config.clf_rate)

@@ -175,6 +175,11 @@ class SignalSource(nn.Module):
         self.margin_rate = margin_rate
         self.dt = float(dt)
 
+    @property
+    def needs_history(self) -> bool:
+        """Whether the signals read the margin's sample history (a margin with its sampled rates)."""
+        return self.use_margin and self.margin_rate
+
     def forward(
         self,
         t: torch.Tensor,

@@ -1,13 +1,13 @@
-"""The closed loop's integration half as one pure function of tensors, eager or compiled.
+"""The closed loop's step as two modules, each run eagerly or compiled: the control half and the plant.
 
 Between two samples the input ``u`` and the learned weights are held, and the local agent, the
 external agents and the observers are integrated jointly (the observers see the continuous output
 ``C z(t)``). :class:`Plant` holds the three modules; its ``forward`` is that step, written once for
 any local model, external dynamics and observer network.
 
-The forward depends only on its inputs and the modules' tensors, so with ``ScenarioConfig.compile``
-the closed loop runs it through :func:`aicbf_torch.compiling.compiled` (one compile per structure
-and process), beside the observers' second derivative and the barrier rows.
+:class:`ControlHalf` is the other half, everything before the QP. Both forwards depend only on their
+inputs and the modules' tensors and settings, so with ``ScenarioConfig.compile`` the closed loop runs
+them through :func:`aicbf_torch.compiling.compiled` (one compile per structure and process).
 """
 
 from __future__ import annotations
@@ -72,6 +72,7 @@ class Plant(nn.Module):
             return self.step_fn(fn, t, (x, z, zhat), self.dt, k1=k1)
         return self.step_fn(fn, t, (x, z, zhat), self.dt)
 
+
 def _accepts_k1(step_fn: Callable) -> bool:
     try:
         return "k1" in inspect.signature(step_fn).parameters
@@ -84,9 +85,9 @@ class ControlHalf(nn.Module):
     the observers' rates, the barrier signals, the rows with the CLF terms, the nominal input and the
     true-state quantities the metrics read.
 
-    ``forward(x, z, z_dot, y, y_dot, t, history) -> dict`` of tensors (keys in :data:`CONTROL_OUTPUTS`)
-    and the margin's new history; it updates the bank's learned parameters in place (the law's step) and
-    depends otherwise only on its inputs and the modules' tensors, so it runs eagerly or compiled.
+    ``forward(x, z, z_dot, y, y_dot, t, history) -> (dict of tensors, the margin's new history)``; it
+    updates the bank's learned parameters in place (the law's step) and depends otherwise only on its
+    inputs and the modules' tensors, so it runs eagerly or compiled.
 
     Args:
         bank: the observer bank.
@@ -107,12 +108,18 @@ class ControlHalf(nn.Module):
         super().__init__()
         self.bank, self.signals, self.rows, self.nominal = bank, signals, rows, nominal
         self.law = law
-        self.core = law_view(law) if law is not None else None
+        self.core = law  # law_view(law) for a compiled step (see use_view)
         self.learning = law is not None
         self.safety_barrier = safety_barrier
         self.position_indices = list(position_indices)
         self.needs_rates = needs_rates
         self.optimizer_step = optimizer_step
+
+    def use_view(self) -> None:
+        """Run the law's update through :func:`~aicbf_torch.laws.base.law_view` (what a compiled forward
+        needs; the same update on the same attributes)."""
+        if self.law is not None:
+            self.core = law_view(self.law)
 
     def _law_step(self, y: torch.Tensor, y_dot: torch.Tensor | None) -> tuple[LawStepResult | None, dict | None]:
         if not self.learning:
