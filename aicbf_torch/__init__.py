@@ -12,8 +12,8 @@ from .barriers import FunctionBarrier, make_barrier
 from .checkpoints import load_observer, save_observer, train_observer
 from .control import ControllerConfig, SafetyController
 from .experiment import compare_modes, run_experiment
-from .laws import PaperLaw, StaticGradientLaw
-from .observers import LawConfig, ObserverBank, ObserverConfig
+from .laws import LawConfig, PaperLaw, StaticGradientLaw
+from .observers import ObserverBank, ObserverConfig
 from .scenarios import ScenarioConfig, get_scenario
 from .sim.closed_loop import build_simulation, simulate
 

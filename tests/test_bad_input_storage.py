@@ -23,7 +23,8 @@ from aicbf_torch.atomic import STALE_AFTER_S, atomic_write_bytes, temp_name, tem
 from aicbf_torch.checkpoints import load_observer, read_checkpoint_info, read_container, save_observer
 from aicbf_torch.checkpoints.format import available_memory_bytes, metadata_digest
 from aicbf_torch.exceptions import CheckpointError, ConfigError, Interrupted
-from aicbf_torch.observers import POSITIONS_C, LawConfig, ObserverConfig
+from aicbf_torch.laws import LawConfig
+from aicbf_torch.observers import POSITIONS_C, ObserverConfig
 from aicbf_torch.sweeps import ResultStore, parse_sweep, read_rows, run_sweep
 
 REPO = Path(__file__).resolve().parents[1]

@@ -30,7 +30,8 @@ from aicbf_torch.checkpoints import (
 )
 from aicbf_torch.checkpoints.format import metadata_digest
 from aicbf_torch.exceptions import CheckpointError
-from aicbf_torch.observers import FULL_STATE_C, POSITIONS_C, LawConfig, ObserverConfig
+from aicbf_torch.laws import LawConfig
+from aicbf_torch.observers import FULL_STATE_C, POSITIONS_C, ObserverConfig
 from aicbf_torch.observers.approximators import EnsembleMLP, LinearInW, StackedModule
 from aicbf_torch.observers.bank import ObserverBank
 from aicbf_torch.scenarios import get_scenario

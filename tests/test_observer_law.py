@@ -8,14 +8,13 @@ from conftest import random_system
 
 from aicbf_torch.dynamics import ExternalUAVs, LinearExternal
 from aicbf_torch.exceptions import AicbfError
-from aicbf_torch.laws import PaperLaw, StaticGradientLaw
+from aicbf_torch.laws import LawConfig, PaperLaw, StaticGradientLaw
 from aicbf_torch.laws.derivatives import build_derivative
 from aicbf_torch.observers import (
     FULL_STATE_C,
     PAPER_A,
     POSITIONS_C,
     Approximator,
-    LawConfig,
     LinearInW,
     ObserverBank,
     ObserverConfig,

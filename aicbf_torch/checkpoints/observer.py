@@ -33,9 +33,9 @@ import torch
 from torch import nn
 
 from ..exceptions import CheckpointError, ConfigError
+from ..laws.config import LawConfig
 from ..observers.approximators import Approximator, StackedModule, build_approximator
 from ..observers.bank import ObserverBank
-from ..observers.config import LawConfig
 from .format import (
     FORMAT_VERSION,
     atomic_write,

@@ -5,6 +5,7 @@ from __future__ import annotations
 from ..observers.bank import ObserverBank
 from ..registry import Registry
 from .base import LawStepResult, ObserverLaw
+from .config import PAPER_ALPHA, LawConfig
 from .derivatives import (
     DERIVATIVES,
     ExactDerivative,
@@ -29,9 +30,11 @@ def build_law(name: str, bank: ObserverBank, **options: object) -> ObserverLaw:
 __all__ = [
     "DERIVATIVES",
     "LAWS",
+    "PAPER_ALPHA",
     "ExactDerivative",
     "FilteredDerivative",
     "FiniteDifference",
+    "LawConfig",
     "LawStepResult",
     "ObserverLaw",
     "OutputDerivative",

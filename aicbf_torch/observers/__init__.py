@@ -3,7 +3,7 @@
 from .activations import ACTIVATIONS, get_activation
 from .approximators import APPROXIMATORS, Approximator, EnsembleMLP, LinearInW, StackedModule, build_approximator
 from .bank import ObserverBank
-from .config import FULL_STATE_C, PAPER_A, PAPER_ALPHA, POSITIONS_C, LawConfig, ObserverConfig
+from .config import FULL_STATE_C, PAPER_A, POSITIONS_C, ObserverConfig
 from .design import check_hurwitz, check_observable, observability_matrix, place_observer_gain
 
 __all__ = [
@@ -11,11 +11,9 @@ __all__ = [
     "APPROXIMATORS",
     "FULL_STATE_C",
     "PAPER_A",
-    "PAPER_ALPHA",
     "POSITIONS_C",
     "Approximator",
     "EnsembleMLP",
-    "LawConfig",
     "LinearInW",
     "ObserverBank",
     "ObserverConfig",

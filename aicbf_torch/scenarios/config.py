@@ -14,8 +14,9 @@ from torch import nn
 
 from ..control.config import ControllerConfig, RobustConfig
 from ..exceptions import ConfigError
+from ..laws.config import LawConfig
 from ..observers.bank import ObserverBank
-from ..observers.config import LawConfig, ObserverConfig
+from ..observers.config import ObserverConfig
 from .coerce import coerce_setting, describe
 
 MODES = ("none", "cbf", "aicbf", "oracle", "raicbf", "rcbf")

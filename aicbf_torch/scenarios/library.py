@@ -13,7 +13,8 @@ import numpy as np
 
 from ..control.config import ControllerConfig
 from ..exceptions import ConfigError, UnknownNameError
-from ..observers.config import FULL_STATE_C, POSITIONS_C, LawConfig, ObserverConfig
+from ..laws.config import LawConfig
+from ..observers.config import FULL_STATE_C, POSITIONS_C, ObserverConfig
 from ..registry import Registry
 from .config import ExternalConfig, ScenarioConfig
 
