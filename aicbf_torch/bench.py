@@ -28,6 +28,7 @@ import os
 import platform
 import statistics
 import subprocess
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -154,7 +155,12 @@ def _load(name: str) -> Any:
     if spec is None or spec.loader is None or not path.exists():
         raise ImportError(f"{path} not found (the benchmarks folder ships with the repository, not the wheel)")
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    sys.modules[spec.name] = module  # dataclasses look their module up while it executes
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[spec.name]
+        raise
     return module
 
 

@@ -54,7 +54,11 @@ class ControllerConfig:
             (relative-degree-2 barriers only).
         r_min: safety radius of the barriers.
         gamma: the margin's constant, ``margin = |ytilde| / sqrt(gamma)`` (paper: 1.5).
-        u_min, u_max: input box: ``None``, one number, or one per input (``+-inf`` for none).
+        u_min, u_max: input box: ``None``, one number, or one per input (``+-inf`` for none). Without a
+            box the QP may return any input its rows ask for.
+        u_plausible: a bound on every input's magnitude (for the planar UAV, an acceleration in m/s^2)
+            beyond which a scenario-step is counted (``implausible_input_steps`` in the run summary) and
+            warned about once; not enforced (that is the box's job).
         slack_weight: weight of the barrier slacks when the hard QP fails.
         fallback: ``brake``, ``nominal`` or ``last_safe``, applied when the relaxed QP fails too.
         brake_gain: ``k_brake`` of ``u = -k_brake v``.
@@ -82,6 +86,7 @@ class ControllerConfig:
     gamma: float = 1.5
     u_min: float | Sequence[float] | None = None
     u_max: float | Sequence[float] | None = None
+    u_plausible: float = 100.0
     slack_weight: float = 1e6
     fallback: str = "brake"
     brake_gain: float = 1.0
@@ -116,6 +121,7 @@ class ControllerConfig:
             "slack_weight",
             "brake_gain",
             "active_tol",
+            "u_plausible",
         ):
             _positive(name, getattr(self, name))
         if (

@@ -171,6 +171,8 @@ class SafetyController:
         lg = torch.einsum("bkn,bnm->bkm", grad_x, g)  # (B, 1, m)
         scale = grad_x.abs().amax().clamp_min(1.0)
         acts = bool((lg.abs() > 1e-9 * scale).any())
+        if barrier.relative_degree == 2 and not acts:
+            self._check_second_order(barrier, x, zhat, margin, g, probes)
         if barrier.relative_degree == 1 and not acts:
             raise ConfigError(
                 f"the input does not act on barrier {barrier!r}: L_g h = 0 at {probes} random states, so its "
@@ -182,6 +184,28 @@ class SafetyController:
                 f"barrier {barrier!r} is declared of relative degree 2, but the input acts on it directly "
                 "(L_g h != 0 at random states, e.g. a norm over positions and velocities when the inputs are "
                 "accelerations): use relative_degree=1"
+            )
+
+    def _check_second_order(self, barrier: Barrier, x: torch.Tensor, zhat: torch.Tensor, margin: torch.Tensor,
+                            g: torch.Tensor, probes: int) -> None:
+        """Refuse a relative-degree-2 barrier whose second derivative the input does not reach either:
+        ``L_g L_f h = d(dh/dx . f)/dx g = 0`` at every probe (e.g. a constant barrier)."""
+        f_single = lambda xi: self.dynamics.f(xi.unsqueeze(0)).squeeze(0)  # noqa: E731
+
+        def lf_h(xi: torch.Tensor, zi: torch.Tensor, mi: torch.Tensor) -> torch.Tensor:
+            return torch.func.grad(barrier.h)(xi, zi, mi) @ f_single(xi)
+
+        try:
+            with torch.enable_grad():
+                second = torch.func.vmap(torch.func.vmap(torch.func.grad(lf_h), in_dims=(None, 0, 0)))(x, zhat, margin)
+        except (RuntimeError, TypeError, ValueError):
+            return  # the first-order probe has warned or passed; this one is an extra check
+        lg2 = torch.einsum("bkn,bnm->bkm", second, g)  # (B, 1, m)
+        if not bool((lg2.abs() > 1e-9 * second.abs().amax().clamp_min(1.0)).any()):
+            raise ConfigError(
+                f"the input does not act on barrier {barrier!r}: L_g h = 0 and L_g L_f h = 0 at {probes} random "
+                "states, so its relative-degree-2 rows can never be met (a constant barrier, or one of the "
+                "external agent only); give h a dependence on the local agent's position"
             )
 
     def reset(self) -> None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -367,6 +368,8 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
     history: tuple = (None, None)
     needs_history = parts.control is not None and parts.control.signals.needs_history
     per_scenario_nonfinite = torch.zeros(cfg.batch, dtype=torch.long)
+    implausible = torch.zeros(cfg.batch, dtype=torch.long, device=x.device)  # (B,) steps with |u_i| > u_plausible
+    u_plausible = controller.config.u_plausible
     started = time.perf_counter()
     t = 0.0
     for k in iterator:
@@ -415,6 +418,7 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
             status = result.status_code.to(x.device)
             if result.nonfinite is not None:
                 per_scenario_nonfinite += result.nonfinite.cpu()
+            implausible += u.abs().amax(-1) > u_plausible
             metrics.update(z=z, zhat=zhat, margin=margin, h_true=h_true, h_est=h_est, distance=distance,
                            status=result.codes if result.codes is not None else status, pos=pos,
                            delta=result.delta, t=t, error_entries=parts.error_entries,
@@ -476,8 +480,18 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
         ),
     )
     summaries = metrics.summaries(cfg, record, wall_time_s=wall, configs=sim.configs, uses_margin=parts.uses_margin)
-    for summary, count in zip(summaries, per_scenario_nonfinite.tolist(), strict=True):
+    for summary, count, wild in zip(summaries, per_scenario_nonfinite.tolist(), implausible.tolist(), strict=True):
         summary["nonfinite_rows_steps"] = int(count)
+        summary["implausible_input_steps"] = int(wild)
+    if bool((implausible > 0).any()):
+        warnings.warn(
+            f"the QP's input exceeded controller.u_plausible = {u_plausible:g} in "
+            f"{int(implausible.sum())} scenario-step(s) (implausible_input_steps in the summary); without an "
+            "input box (controller.u_min, controller.u_max) the rows may ask for any input, e.g. with a tiny "
+            "controller.gamma or a barrier that nearly loses relative degree",
+            RuntimeWarning,
+            stacklevel=3,
+        )
     return SimulationResult(cfg, record, summaries, bank, sim.law, wall)
 
 
