@@ -263,18 +263,14 @@ def _montecarlo_owner(family: str, T: float, overrides: dict[str, object]) -> Ow
     """The :data:`~aicbf_torch.outputs.Owner` of a Monte Carlo folder: rows of the same family, ``T`` and
     settings may be resumed; anything else is another run's."""
     from .montecarlo.runner import MONTECARLO_DEFAULTS, run_id
-    from .sweeps.results import RESULTS_NAME, read_rows
+    from .sweeps.results import RESULTS_NAME, folder_rows
 
     digest = run_id(family, T, {**MONTECARLO_DEFAULTS, **overrides}, "mode", 0).rsplit("/", 1)[-1]
 
     def owner(folder: Path) -> str | None:
-        names = sorted(e.name for e in folder.iterdir())
-        foreign = [n for n in names if n not in MONTECARLO_FILES and not n.startswith(".")]  # locks, temporary files
+        foreign, rows = folder_rows(folder, MONTECARLO_FILES, "a Monte Carlo's")
         if foreign:
-            return f"files that are not a Monte Carlo's ({', '.join(foreign[:5])})"
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            rows = read_rows(folder / RESULTS_NAME) if (folder / RESULTS_NAME).is_file() else []
+            return foreign
         other = [r for r in rows if r.get("family") != family or str(r.get("run_id", "")).rsplit("/", 1)[-1] != digest]
         if not other:
             return None

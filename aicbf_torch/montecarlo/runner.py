@@ -16,13 +16,9 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import multiprocessing
-import os
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -296,34 +292,11 @@ def _command(family: str, seeds: Sequence[int], modes: Sequence[str], T: float, 
 
 def _run_local(chunks: list[Chunk], workers: int, record: Callable[[Chunk, list[dict]], None]) -> None:
     """Run ``chunks`` on ``workers`` spawned processes that die with this one; stop them on any exit."""
-    from ..sweeps.runner import _init_worker
+    from ..sweeps.runner import run_on_processes
 
-    ctx = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                               initargs=(os.getpid(),))
-    futures: dict[Future, Chunk] = {}
-    clean = False
-    try:
-        futures = {pool.submit(run_chunk, c): c for c in chunks}
-        pending = set(futures)
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in done:
-                record(futures[fut], fut.result())
-        clean = True
-    except BrokenProcessPool as exc:
-        raise AicbfError(
-            "a Monte Carlo worker process died (killed, or out of memory: try a smaller --chunk); finished rows are "
-            "kept, run the same command again to resume"
-        ) from exc
-    finally:
-        if not clean:
-            for fut in futures:
-                fut.cancel()
-            for process in list(getattr(pool, "_processes", {}).values()):
-                if process.is_alive():
-                    process.terminate()
-        pool.shutdown(wait=True, cancel_futures=True)
+    run_on_processes(run_chunk, chunks, workers, record,
+                     "a Monte Carlo worker process died (killed, or out of memory: try a smaller --chunk); finished "
+                     "rows are kept, run the same command again to resume", error=AicbfError)
 
 
 def _run_ray(chunks: list[Chunk], workers: int, record: Callable[[Chunk, list[dict]], None]) -> None:

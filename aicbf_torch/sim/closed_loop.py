@@ -49,7 +49,7 @@ from .metrics import RunningMetrics
 from .record import SimulationRecord
 from .robust import RobustSource
 from .signals import SignalSource
-from .step import ControlHalf, Plant
+from .step import ControlHalf, Plant, true_pair_values
 
 
 @dataclass
@@ -233,8 +233,7 @@ class LoopParts:
     constants the loop reads.
 
     Attributes:
-        plant: the integration step (:class:`~aicbf_torch.sim.step.Plant`), eager.
-        integrate: ``plant`` or its compiled forward.
+        integrate: the integration step (:class:`~aicbf_torch.sim.step.Plant`) or its compiled forward.
         control: the control half (:class:`~aicbf_torch.sim.step.ControlHalf`) of the estimate and oracle
             modes, eager (``None`` in the robust modes).
         control_steady: ``control`` or its compiled forward, used once the output derivative exists and,
@@ -246,7 +245,6 @@ class LoopParts:
         position: the local state's position entries.
     """
 
-    plant: Plant
     integrate: Callable[..., tuple[torch.Tensor, ...]]
     control: ControlHalf | None
     control_steady: Callable[..., tuple[dict, tuple]] | None
@@ -288,7 +286,6 @@ def prepare(sim: Simulation) -> LoopParts:
     if compile_control:
         control.use_view()
     return LoopParts(
-        plant=plant,
         integrate=compiled(plant) if cfg.compile else plant,
         control=control,
         control_steady=compiled(control) if compile_control else control,
@@ -364,7 +361,6 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
     vel_sel = list(controller.config.velocity_indices)
     unbounded = x.new_full((cfg.batch, cfg.n_agents), math.nan)  # (B, N): no robust bound in this mode
     bounds = (unbounded,) * 5
-    no_margin = x.new_zeros(cfg.batch, cfg.n_agents)  # (B, N), read only
     history: tuple = (None, None)
     needs_history = parts.control is not None and parts.control.signals.needs_history
     per_scenario_nonfinite = torch.zeros(cfg.batch, dtype=torch.long)
@@ -410,8 +406,7 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
             bounds = (rsig.eps_v, rsig.eps_a, err_v, err_a, rsig.eps_a + gains * rsig.eps_v)
             margin = estimation_margin(y - zhat @ CT, controller.config.gamma)  # (B, N)
             objective = law_result.objective_before if law_result is not None else torch.zeros_like(margin)
-            h_true = barrier_values(sim.safety_barrier, x, z, no_margin)
-            distance = torch.linalg.vector_norm(x[:, None, pos] - z[..., pos], dim=-1)  # (B, N)
+            h_true, distance = true_pair_values(sim.safety_barrier, x, z, pos)
         with section("metrics"):
             u = result.u
             h_est = result.h if controller.barrier.produces_rows and result.h is not None else h_true

@@ -80,6 +80,14 @@ def _accepts_k1(step_fn: Callable) -> bool:
         return False
 
 
+def true_pair_values(barrier: Barrier, x: torch.Tensor, z: torch.Tensor,
+                     position: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(h_true, distance)``, each ``(B, N)``: the safety barrier on the true states with no margin, and the
+    true position distance of every (local, external) pair, from ``x (B, n)`` and ``z (B, N, n)``."""
+    h_true = barrier.values(x, z, x.new_zeros(z.shape[:2]))
+    return h_true, torch.linalg.vector_norm(x[:, None, position] - z[..., position], dim=-1)
+
+
 class ControlHalf(nn.Module):
     """One sample's torch work before the QP, in the estimate and oracle modes: the learning law's step,
     the observers' rates, the barrier signals, the rows with the CLF terms, the nominal input and the
@@ -149,18 +157,18 @@ class ControlHalf(nn.Module):
         s, history = self.signals(t, z, z_dot, y, y_dot, zhat, zhat_dot, ytilde, param_rates, history)
         row_tensors = self.rows(x, s.zhat, s.zhat_dot, s.zhat_ddot, s.margin, s.margin_dot, s.margin_ddot)
         margin = estimation_margin(ytilde, self.signals.gamma)  # (B, N)
-        pos = self.position_indices
+        h_true, distance = true_pair_values(self.safety_barrier, x, z, self.position_indices)
         out = dict(
             zhat=zhat,
             zhat_dot=zhat_dot,
             margin=margin,
             rows=row_tensors,
             u_nom=self.nominal(x),
-            h_true=self.safety_barrier.values(x, z, torch.zeros_like(margin)),
-            distance=torch.linalg.vector_norm(x[:, None, pos] - z[..., pos], dim=-1),  # (B, N)
+            h_true=h_true,
+            distance=distance,
             objective=law_result.objective_before if law_result is not None else torch.zeros_like(margin),
         )
         return out, history
 
 
-__all__ = ["ControlHalf", "Plant"]
+__all__ = ["ControlHalf", "Plant", "true_pair_values"]

@@ -14,13 +14,12 @@ import argparse
 import json
 import os
 import sys
-import warnings
 from pathlib import Path
 
 from ..exceptions import AicbfError, ConfigError, SweepError
 from ..outputs import Owner, output_path, prepare_output_dir
 from ..scenarios import parse_value
-from .results import RESULTS_NAME, read_rows
+from .results import RESULTS_NAME, folder_rows
 from .runner import BACKENDS, run_sweep
 from .spec import Sweep, check_runs, load_sweep
 
@@ -74,13 +73,9 @@ def sweep_owner(sweep: Sweep) -> Owner:
             if described.get("name") == sweep.name and described.get("scenario") == sweep.scenario:
                 return None
             return f"the sweep {described.get('name')!r} of scenario {described.get('scenario')!r} (sweep.json)"
-        names = sorted(e.name for e in folder.iterdir())
-        foreign = [n for n in names if n not in SWEEP_FILES and not n.startswith(".")]  # locks, temporary files
+        foreign, rows = folder_rows(folder, SWEEP_FILES, "a sweep's")
         if foreign:
-            return f"files that are not a sweep's ({', '.join(foreign[:5])})"
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            rows = read_rows(folder / RESULTS_NAME) if (folder / RESULTS_NAME).is_file() else []
+            return foreign
         other = [r for r in rows if r.get("sweep") != sweep.name or "family" in r]
         if not other:
             return None

@@ -104,6 +104,21 @@ def _describe(value: Any) -> str:
     return f"{kind} ({text})"
 
 
+def folder_rows(folder: Path, known: Iterable[str], kind: str) -> tuple[str | None, list[dict]]:
+    """What a run folder holds besides ``known`` entries (hidden ones, locks and temporary files, aside),
+    described for a refusal (``None`` when nothing), and its ``results.jsonl`` rows read without
+    warnings (``[]`` when there are other entries or no results file). ``kind`` names the run
+    ("a sweep's")."""
+    known = set(known)
+    foreign = [n for n in sorted(e.name for e in folder.iterdir()) if n not in known and not n.startswith(".")]
+    if foreign:
+        return f"files that are not {kind} ({', '.join(foreign[:5])})", []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rows = read_rows(folder / RESULTS_NAME) if (folder / RESULTS_NAME).is_file() else []
+    return None, rows
+
+
 def read_rows(path: str | Path, repair: bool = False, check: RowCheck | None = row_problem) -> list[dict[str, Any]]:
     """Every complete row of a ``results.jsonl`` file, in file order ([] if it does not exist).
 

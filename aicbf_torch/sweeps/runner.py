@@ -375,25 +375,26 @@ def _run_inline(tasks: list[RunTask], on_row: Callable[[dict], None]) -> None:
         torch.set_num_threads(threads)
 
 
-def _run_local(tasks: list[RunTask], workers: int, on_row: Callable[[dict], None]) -> None:
+def run_on_processes(fn: Callable[[Any], Any], items: list[Any], workers: int,
+                     on_done: Callable[[Any, Any], None], broken: str, error: type[Exception] = SweepError) -> None:
+    """``fn(item)`` for every item on ``workers`` spawned processes that die with this one; ``on_done(item,
+    result)`` as each finishes. On any exit other than completion the pending work is cancelled and the
+    workers terminated; a worker that died raises ``error(broken)``."""
     ctx = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                                initargs=(os.getpid(),))
-    futures: set[Future] = set()
+    futures: dict[Future, Any] = {}
     clean = False
     try:
-        futures = {pool.submit(execute_run, task) for task in tasks}
-        while futures:
-            done, futures = wait(futures, return_when=FIRST_COMPLETED)
+        futures = {pool.submit(fn, item): item for item in items}
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
-                on_row(fut.result())
+                on_done(futures[fut], fut.result())
         clean = True
     except BrokenProcessPool as exc:
-        raise SweepError(
-            "a sweep worker process died (killed, out of memory, or the calling script re-ran itself: guard a "
-            "script that calls run_sweep with `if __name__ == \"__main__\":`); finished runs are kept, run the "
-            "sweep again to resume"
-        ) from exc
+        raise error(broken) from exc
     finally:
         if not clean:
             for fut in futures:
@@ -402,6 +403,13 @@ def _run_local(tasks: list[RunTask], workers: int, on_row: Callable[[dict], None
                 if process.is_alive():
                     process.terminate()
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _run_local(tasks: list[RunTask], workers: int, on_row: Callable[[dict], None]) -> None:
+    run_on_processes(execute_run, tasks, workers, lambda task, row: on_row(row),
+                     "a sweep worker process died (killed, out of memory, or the calling script re-ran itself: guard "
+                     "a script that calls run_sweep with `if __name__ == \"__main__\":`); finished runs are kept, "
+                     "run the sweep again to resume")
 
 
 def _run_ray(tasks: list[RunTask], workers: int | None, address: str | None, on_row: Callable[[dict], None]) -> None:
