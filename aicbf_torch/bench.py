@@ -38,6 +38,8 @@ import numpy as np
 import torch
 
 from . import compiling
+from .control.problem import assemble
+from .control.qp import DEFAULT_SOLVER_OPTIONS
 from .scenarios import get_scenario
 from .scenarios.config import ScenarioConfig
 from .sim import closed_loop
@@ -83,13 +85,18 @@ def machine_info() -> dict[str, Any]:
 class _QPLog(closed_loop.StepTimer):
     """A step timer that also keeps every QP's inputs (for the bare PIQP replay)."""
 
-    def __init__(self) -> None:
+    def __init__(self, p: float) -> None:
         super().__init__()
-        self.qps: list[tuple[np.ndarray, ...]] = []
+        self.p = p
+        self.qps: list[tuple[np.ndarray, ...]] = []  # (P, q, G, h) of every scenario's QP
 
     def on_qp(self, rows: Any, clf_terms: Any, u_nom: torch.Tensor, clf_rate: float) -> None:
-        self.qps.append(tuple(np.array(a.detach().cpu().numpy(), copy=True) for a in (
-            rows.Lg_h, rows.drift, clf_terms.Lg_V, clf_terms.Lf_V + clf_rate * clf_terms.V, u_nom)))
+        empty_box = (u_nom.new_zeros(0, u_nom.shape[1] + 1), u_nom.new_zeros(0))
+        problem = assemble(rows.Lg_h, rows.drift, clf_terms.Lg_V, clf_terms.Lf_V + clf_rate * clf_terms.V, u_nom,
+                           p=self.p, G_box=empty_box[0], h_box=empty_box[1])
+        P = np.diag(problem.P.cpu().numpy())
+        for q, G, h in zip(*(t.cpu().numpy() for t in (problem.q, problem.G, problem.h)), strict=True):
+            self.qps.append((P, q.copy(), np.asfortranarray(G), h.copy()))
 
 
 def _run_once(cfg: ScenarioConfig, timer: closed_loop.StepTimer | None = None, **parts: Any) -> float:
@@ -111,28 +118,15 @@ def measure(cfg: ScenarioConfig, repeats: int, breakdown: bool = False, **parts:
     return out
 
 
-def replay_bare_piqp(qps: list[tuple[np.ndarray, ...]], p: float, options: dict[str, Any], repeats: int) -> float:
+def replay_bare_piqp(qps: list[tuple[np.ndarray, ...]], options: dict[str, Any], repeats: int) -> float:
     """Median microseconds per QP of PIQP alone (``DenseSolver.setup`` + ``solve``) on the logged QPs.
 
-    ``qps`` holds ``(Lg_h (B, N, m), cbf_drift (B, N), Lg_V (B, m), clf_drift (B,), u_nom (B, m))`` per
-    step, as the controller passed them to the QP; the matrices are assembled beforehand (not timed)
-    exactly as :class:`~aicbf_torch.control.qp.CbfClfQP` assembles them (no input box here).
+    ``qps`` holds ``(P, q, G, h)`` per scenario-step, assembled by
+    :func:`~aicbf_torch.control.problem.assemble` as the controller assembles them (no input box here).
     """
     import piqp
 
-    problems = []
-    for lg, cd, lgv, cld, un in qps:
-        B, N, m = lg.shape
-        for b in range(B):
-            G = np.zeros((N + 1, m + 1))
-            G[:N, :m] = -lg[b]
-            G[N, :m] = lgv[b]
-            G[N, m] = -1.0
-            h = np.r_[cd[b], -cld[b]]
-            q = np.r_[-un[b], 0.0]
-            problems.append((q, np.asfortranarray(G), h))
-    m = qps[0][0].shape[2]
-    P = np.asfortranarray(np.diag(np.r_[np.ones(m), 2.0 * p]))
+    m = qps[0][1].shape[0] - 1
     solver = piqp.DenseSolver()
     solver.settings.verbose = False
     for name, value in options.items():
@@ -141,10 +135,10 @@ def replay_bare_piqp(qps: list[tuple[np.ndarray, ...]], p: float, options: dict[
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        for q, G, h in problems:
+        for P, q, G, h in qps:
             solver.setup(P, q, A0, b0, G, None, h, None, None)
             solver.solve()
-        times.append((time.perf_counter() - t0) / len(problems))
+        times.append((time.perf_counter() - t0) / len(qps))
     return 1e6 * statistics.median(times)
 
 
@@ -246,13 +240,11 @@ def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0, 
         warnings.simplefilter("ignore")
         cfg1 = base.replace(T=steps(400) * dt)
         out["b1"] = _stages(cfg1, repeats, breakdown=True)
-        log = _QPLog()
-        _run_once(cfg1, timer=log)
-        from .control.qp import DEFAULT_SOLVER_OPTIONS
-
         ctl_cfg = cfg1.controller_config()
+        log = _QPLog(ctl_cfg.p)
+        _run_once(cfg1, timer=log)
         options = {**DEFAULT_SOLVER_OPTIONS["piqp"], **ctl_cfg.solver_options}
-        out["bare_piqp_us"] = replay_bare_piqp(log.qps, ctl_cfg.p, options, repeats=max(3, repeats))
+        out["bare_piqp_us"] = replay_bare_piqp(log.qps, options, repeats=max(3, repeats))
         out["bare_piqp_method"] = (
             "piqp.DenseSolver (piqp's Python API): setup(P, c, A, b, G, None, h_u) + solve() per QP on one "
             "reused solver object, matrices prebuilt, toolkit tolerances; median over repeats of the mean per QP"

@@ -12,6 +12,7 @@ import torch
 
 from aicbf_torch.barriers import FunctionBarrier
 from aicbf_torch.control import (
+    DEFAULT_SOLVER_OPTIONS,
     CbfClfQP,
     ControllerConfig,
     PDNominal,
@@ -21,6 +22,7 @@ from aicbf_torch.control import (
     lyapunov_clf,
     paper_clf,
 )
+from aicbf_torch.control.backends import PiqpDenseBackend, QpsolversBackend
 from aicbf_torch.dynamics.local import PlanarUAV
 from aicbf_torch.exceptions import ConfigError, MeasurementError, SolverError, UnknownNameError
 
@@ -146,7 +148,7 @@ def test_solver_failure_applies_the_fallback(kind: str, monkeypatch: pytest.Monk
     inputs["zhat"][:] = EXTERNAL[:1]
     first = ctl.step(**inputs)  # a normal step: remembered as the last safe input
     assert first.status == [QPStatus.OPTIMAL] * 2
-    monkeypatch.setattr(CbfClfQP, "_solve_one", lambda self, P, q, G, h: None)
+    monkeypatch.setattr(PiqpDenseBackend, "solve_one", lambda self, P, q, G, h: None)
     with pytest.warns(RuntimeWarning, match="fallback"):
         res = ctl.step(**inputs)
     assert res.status == [QPStatus.FAILED_FALLBACK] * 2 and res.n_fallback == 2
@@ -161,7 +163,7 @@ def test_solver_failure_applies_the_fallback(kind: str, monkeypatch: pytest.Monk
 
 
 def test_qp_without_fallback_raises_on_failure(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(CbfClfQP, "_solve_one", lambda self, P, q, G, h: None)
+    monkeypatch.setattr(PiqpDenseBackend, "solve_one", lambda self, P, q, G, h: None)
     inst = {k: torch.as_tensor(v) for k, v in random_instances(2, 1, 2, seed=2).items()}
     with pytest.raises(SolverError, match="fallback_u"):
         CbfClfQP(2).solve(**inst)
@@ -286,3 +288,61 @@ def test_solver_options_the_backend_rejects_are_refused_up_front():
 
     with pytest.raises(ConfigError, match="eps_abs_typo"):
         CbfClfQP(2, solver="piqp", solver_options={"eps_abs_typo": 1e-9})
+
+
+def _conflicting_instances(count: int, seed: int) -> dict[str, torch.Tensor]:
+    """Random instances where about half the hard problems conflict with the box |u| <= 0.5."""
+    inst = {k: torch.as_tensor(v) for k, v in random_instances(count, 3, 2, seed=seed).items()}
+    inst["cbf_drift"] = inst["cbf_drift"] - torch.linspace(0.0, 3.0, count)[:, None]  # rows need ever larger u
+    return inst
+
+
+@pytest.mark.parametrize("solver", ["qpsolvers/piqp", "torch_batched"])
+def test_the_policy_gives_every_backend_the_same_statuses(solver: str) -> None:
+    """PIQP direct, PIQP through qpsolvers.solve_problem and the batched torch solver under one policy."""
+    inst = _conflicting_instances(24, seed=5)
+    ref = CbfClfQP(2, u_min=-0.5, u_max=0.5).solve(**inst)
+    qp = CbfClfQP(2, solver=solver.split("/")[-1], u_min=-0.5, u_max=0.5)
+    if solver == "qpsolvers/piqp":
+        qp._backends["piqp"] = QpsolversBackend("piqp", qp.options)
+    other = qp.solve(**inst)
+    n_relaxed = ref.n_relaxed
+    assert 0 < n_relaxed < 24, "the instances should mix optimal and relaxed problems"
+    assert torch.equal(ref.status_code, other.status_code)
+    torch.testing.assert_close(other.u, ref.u, atol=1e-5, rtol=0)
+    assert torch.equal(ref.found, ref.status_code == 0)
+    relaxed = ref.status_code == int(QPStatus.CBF_RELAXED)
+    assert bool((ref.slack[relaxed].amax(-1) > 0).all()) and bool((ref.slack[~relaxed] == 0).all())
+
+
+class _CountingBackend(PiqpDenseBackend):
+    """PIQP that records the batch sizes it was asked to solve and fails every relaxed problem."""
+
+    def __init__(self) -> None:
+        super().__init__(DEFAULT_SOLVER_OPTIONS["piqp"])
+        self.batches: list[int] = []
+
+    def solve_batch(self, problem):  # noqa: ANN001, ANN201
+        self.batches.append(problem.batch)
+        z = super().solve_batch(problem)
+        return z if problem.q.shape[1] == problem.m + 1 else torch.full_like(z, torch.nan)
+
+
+def test_skipped_scenarios_reach_no_backend_and_failed_relaxations_take_the_fallback() -> None:
+    inst = _conflicting_instances(6, seed=8)
+    qp = CbfClfQP(2, u_min=-0.5, u_max=0.5)
+    backend = _CountingBackend()
+    qp._backends["piqp"] = backend
+    skip = torch.tensor([True, False, False, False, False, False])
+    fallback = torch.full((6, 2), 0.25, dtype=F64)
+    res = qp.solve(**inst, skip=skip, fallback_u=fallback)
+    assert backend.batches[0] == 5, "the skipped scenario was sent to the solver"
+    codes = res.status_code
+    assert int(codes[0]) == int(QPStatus.FAILED_FALLBACK)
+    # every hard failure goes to the relaxed problem, which this backend fails: fallback, violation reported
+    hard_failed = codes[1:] != int(QPStatus.OPTIMAL)
+    assert bool(hard_failed.any()) and bool((codes[1:][hard_failed] == int(QPStatus.FAILED_FALLBACK)).all())
+    fb = codes == int(QPStatus.FAILED_FALLBACK)
+    torch.testing.assert_close(res.u[fb], fallback[fb])
+    row = torch.einsum("bkm,bm->bk", inst["Lg_h"][fb], res.u[fb]) + inst["cbf_drift"][fb]
+    torch.testing.assert_close(res.slack[fb], (-row).clamp(min=0.0))

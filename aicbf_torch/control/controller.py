@@ -392,9 +392,11 @@ class SafetyController:
             u_nom,
             fallback_u=lambda: self.fallback(x, u_nom),
             h=rows.h,
+            skip=bad,
         )
         if bad is not None:
-            self._apply_fallback(result, bad, x, u_nom)
+            self.counters.nonfinite_rows_steps += int(bad.sum())
+            result.nonfinite = bad.cpu()
         result.V = clf_terms.V.detach()
         self._record(result)
         self.last_rows = rows
@@ -420,25 +422,10 @@ class SafetyController:
             )
         return bad
 
-    def _apply_fallback(self, result: QPResult, bad: torch.Tensor, x: torch.Tensor, u_nom: torch.Tensor) -> None:
-        """Replace the inputs of the ``bad`` scenarios by the fallback and mark them ``failed_fallback``."""
-        fb = self.fallback(x, u_nom).to(result.u)
-        mask = bad.to(result.u.device)
-        result.u = torch.where(mask.unsqueeze(-1), fb, result.u)
-        result.found = result.found & ~mask
-        idx = bad.nonzero().flatten().tolist()
-        codes = result.codes if result.codes is not None else result.status_code.numpy().copy()
-        codes = codes.copy()
-        codes[idx] = int(QPStatus.FAILED_FALLBACK)
-        result.codes = codes
-        result.status = [QPStatus(int(c)) for c in codes]
-        self.counters.nonfinite_rows_steps += len(idx)
-        result.nonfinite = bad.cpu()
-
     def _record(self, result: QPResult) -> None:
         c = self.counters
         c.steps += 1
-        c.scenario_steps += len(result.status)
+        c.scenario_steps += result.status_code.shape[0]
         n_relaxed, n_failed = result.n_relaxed, result.n_fallback
         c.cbf_relaxed_steps += n_relaxed
         c.qp_failures += n_failed

@@ -415,7 +415,7 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
                 per_scenario_nonfinite += result.nonfinite.cpu()
             implausible += u.abs().amax(-1) > u_plausible
             metrics.update(z=z, zhat=zhat, margin=margin, h_true=h_true, h_est=h_est, distance=distance,
-                           status=result.codes if result.codes is not None else status, pos=pos,
+                           status=result.status_code, pos=pos,
                            delta=result.delta, t=t, error_entries=parts.error_entries,
                            psi=controller.last_rows.psi if controller.last_rows is not None else None,
                            own_barrier=controller.barrier.produces_rows)

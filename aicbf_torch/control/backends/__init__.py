@@ -1,0 +1,66 @@
+"""QP backends: each only solves :class:`~aicbf_torch.control.problem.QPProblem` batches.
+
+The infeasibility policy, the feasibility checks and the activity flags live in
+:mod:`aicbf_torch.control.policy`, written once for every backend. A backend returns ``(B, nv)``
+solutions with NaN rows where it did not solve a problem, and keeps the last error message it saw.
+
+==================  =========================================================================
+name                backend
+==================  =========================================================================
+``piqp``            PIQP's dense solver called directly, one problem at a time (default)
+any qpsolvers name  ``qpsolvers.solve_problem(..., solver=name)`` one problem at a time
+``torch_batched``   the batched interior point in torch, every problem at once
+==================  =========================================================================
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import qpsolvers
+
+from ...exceptions import UnknownNameError
+from .base import QPBackend
+from .piqp_dense import PiqpDenseBackend
+from .qpsolvers_generic import QpsolversBackend
+from .torch_batched import TorchBatchedBackend
+
+TORCH_SOLVERS = ("torch_batched", "auto")
+"""Solver names beyond qpsolvers' backends: the batched interior point in torch and ``auto``
+(PIQP below ``AUTO_BATCH_THRESHOLD`` scenarios, the batched solver from there on)."""
+
+AUTO_BATCH_THRESHOLD = 128
+"""``solver="auto"`` uses the batched torch solver for batches of at least this many scenarios."""
+
+
+def check_solver(name: str) -> str:
+    """``name`` if it is an installed qpsolvers backend or a torch solver, else :class:`UnknownNameError`."""
+    available = list(qpsolvers.available_solvers)
+    if name not in available and name not in TORCH_SOLVERS:
+        raise UnknownNameError(
+            f"QP solver {name!r} is not available; installed qpsolvers backends: {', '.join(available)}, "
+            f"torch solvers: {', '.join(TORCH_SOLVERS)} (install another with pip, e.g. 'pip install piqp')"
+        )
+    return name
+
+
+def make_backend(name: str, options: Mapping[str, Any]) -> QPBackend:
+    """The backend for solver ``name`` (not ``auto``) with the backend's settings ``options``."""
+    if name == "torch_batched":
+        return TorchBatchedBackend()
+    if name == "piqp" and "piqp" in qpsolvers.dense_solvers:
+        return PiqpDenseBackend(options)
+    return QpsolversBackend(check_solver(name), options)
+
+
+__all__ = [
+    "AUTO_BATCH_THRESHOLD",
+    "TORCH_SOLVERS",
+    "PiqpDenseBackend",
+    "QPBackend",
+    "QpsolversBackend",
+    "TorchBatchedBackend",
+    "check_solver",
+    "make_backend",
+]
