@@ -15,19 +15,12 @@ from torch import nn
 from ..control.config import ControllerConfig, RobustConfig
 from ..exceptions import ConfigError
 from ..laws.config import LawConfig
+from ..modes import MODES, PAPER_MODES, ROBUST_MODES
 from ..observers.bank import ObserverBank
 from ..observers.config import ObserverConfig
 from .coerce import coerce_setting, describe
 
-MODES = ("none", "cbf", "aicbf", "oracle", "raicbf", "rcbf")
-"""``none``: nominal control only; ``cbf``: the barrier on the estimates without margin; ``aicbf``: with the
-estimation margin; ``oracle``: the barrier on the true external states and dynamics (no estimation);
-``raicbf``: robust rows on the measured positions with the learned model's acceleration and online error
-bounds; ``rcbf``: the same rows with fixed worst-case bounds and no learning."""
-ROBUST_MODES = ("raicbf", "rcbf")
-PAPER_MODES = ("none", "cbf", "aicbf")
-"""The three modes of the paper's Fig. 11."""
-
+__all__ = ["MODES", "PAPER_MODES", "ROBUST_MODES", "ExternalConfig", "ScenarioConfig", "parse_value"]
 
 @dataclass
 class ExternalConfig:
@@ -186,6 +179,33 @@ class ScenarioConfig:
         """A copy with top-level fields changed."""
         return dataclasses.replace(copy.deepcopy(self), **changes)
 
+    def coerced(self, key: str, value: Any) -> Any:
+        """``value`` coerced to the declared type of the dotted setting ``key`` (as :meth:`with_overrides`
+        sets it), or :class:`ConfigError` naming the key."""
+        _, _, hint = self._setting(key)
+        return coerce_setting(key, hint, value)
+
+    def _setting(self, key: str) -> tuple[Any, str, Any]:
+        """``(section object, field name, declared type)`` of the dotted setting ``key``."""
+        target: Any = self
+        parts = key.split(".")
+        for depth, part in enumerate(parts[:-1]):
+            if not dataclasses.is_dataclass(target) or part not in _field_names(target):
+                where = ".".join(parts[:depth]) or "the scenario"
+                raise ConfigError(f"unknown setting {key!r}: {part!r} is not a section of {where}; sections "
+                                  f"there: {', '.join(_sections(target)) or 'none'}")
+            parent, target = target, getattr(target, part)
+            if not dataclasses.is_dataclass(target):
+                name = ".".join(parts[:depth + 1])
+                kind = describe(typing.get_type_hints(type(parent))[part])
+                raise ConfigError(f"unknown setting {key!r}: {name!r} is a setting, not a section: {name} takes "
+                                  f"{kind}, so it has no keys below it; set it as a whole, e.g. --set {name}=...")
+        leaf = parts[-1]
+        if not dataclasses.is_dataclass(target) or leaf not in _field_names(target):
+            valid = ", ".join(sorted(_field_names(target))) if dataclasses.is_dataclass(target) else ""
+            raise ConfigError(f"unknown setting {key!r}; valid keys here: {valid}")
+        return target, leaf, typing.get_type_hints(type(target))[leaf]
+
     def with_overrides(self, overrides: dict[str, Any]) -> ScenarioConfig:
         """A copy with dotted keys set, e.g. ``{"law.alpha": 2.0, "controller.r_min": 0.4}``.
 
@@ -195,24 +215,7 @@ class ScenarioConfig:
         """
         cfg = copy.deepcopy(self)
         for key, value in overrides.items():
-            target: Any = cfg
-            parts = key.split(".")
-            for depth, part in enumerate(parts[:-1]):
-                if not dataclasses.is_dataclass(target) or part not in _field_names(target):
-                    where = ".".join(parts[:depth]) or "the scenario"
-                    raise ConfigError(f"unknown setting {key!r}: {part!r} is not a section of {where}; sections "
-                                      f"there: {', '.join(_sections(target)) or 'none'}")
-                parent, target = target, getattr(target, part)
-                if not dataclasses.is_dataclass(target):
-                    name = ".".join(parts[:depth + 1])
-                    kind = describe(typing.get_type_hints(type(parent))[part])
-                    raise ConfigError(f"unknown setting {key!r}: {name!r} is a setting, not a section: {name} takes "
-                                      f"{kind}, so it has no keys below it; set it as a whole, e.g. --set {name}=...")
-            leaf = parts[-1]
-            if not dataclasses.is_dataclass(target) or leaf not in _field_names(target):
-                valid = ", ".join(sorted(_field_names(target))) if dataclasses.is_dataclass(target) else ""
-                raise ConfigError(f"unknown setting {key!r}; valid keys here: {valid}")
-            hint = typing.get_type_hints(type(target))[leaf]
+            target, leaf, hint = cfg._setting(key)
             setattr(target, leaf, coerce_setting(key, hint, value))
         return _revalidate(cfg)
 

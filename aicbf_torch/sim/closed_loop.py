@@ -21,6 +21,7 @@ import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
@@ -42,14 +43,17 @@ from ..dynamics.local import LOCAL_MODELS
 from ..exceptions import ConfigError, ShapeError
 from ..laws.base import ObserverLaw, viewable
 from ..laws.derivatives import OutputDerivative
+from ..modes import ROBUST_MODES
 from ..observers.bank import ObserverBank
 from ..resources import check_resources
-from ..scenarios.config import ROBUST_MODES, ScenarioConfig
 from .metrics import RunningMetrics
 from .record import SimulationRecord
 from .robust import RobustSource
 from .signals import SignalSource
 from .step import ControlHalf, Plant, true_pair_values
+
+if TYPE_CHECKING:
+    from ..scenarios.config import ScenarioConfig
 
 
 @dataclass

@@ -32,8 +32,8 @@ import numpy as np
 import torch
 
 from ..exceptions import ConfigError
+from ..modes import ROBUST_MODES
 from ..observers.bank import ObserverBank
-from ..scenarios.config import ROBUST_MODES
 
 PREDICTORS = ("model", "hold")
 """``raicbf``'s acceleration predictors: the learned observer model at the measured state, and the hold of the

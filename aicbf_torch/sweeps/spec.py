@@ -161,35 +161,12 @@ def _where(source: str) -> str:
     return f"sweep file {source}: " if source else "sweep: "
 
 
-def _current_value(cfg: ScenarioConfig, dotted: str) -> Any:
-    target: Any = cfg
-    for part in dotted.split("."):
-        target = getattr(target, part)
-    return target
-
-
 def _coerce(cfg: ScenarioConfig, dotted: str, value: Any, name: str, where: str) -> Any:
-    """``value`` checked against the type of the setting's current value (ints become floats for floats)."""
+    """``value`` coerced to the declared type of setting ``dotted`` (:meth:`ScenarioConfig.coerced`)."""
     try:
-        current = _current_value(cfg, dotted)
-    except AttributeError:
-        current = None
-    if isinstance(current, bool):
-        if not isinstance(value, bool):
-            raise SweepError(f"{where}{name} = {value!r}: {dotted} is true/false; write true or false")
-    elif isinstance(current, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise SweepError(f"{where}{name} = {value!r}: {dotted} is an integer; write e.g. {current}")
-    elif isinstance(current, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise SweepError(f"{where}{name} = {value!r}: {dotted} is a number; write e.g. {current}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise SweepError(f"{where}{name} = {value!r}: {dotted} must be finite")
-    elif isinstance(current, str):
-        if not isinstance(value, str):
-            raise SweepError(f"{where}{name} = {value!r}: {dotted} is a name; write it in quotes, e.g. {current!r}")
-    return value
+        return cfg.coerced(dotted, value)
+    except AicbfError as exc:
+        raise SweepError(f"{where}{name} = {value!r}: {exc}") from exc
 
 
 def _apply(cfg: ScenarioConfig, overrides: dict[str, Any], name: str, where: str) -> ScenarioConfig:
@@ -389,8 +366,8 @@ def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mappi
             good = []
             for v in spec:
                 try:
-                    v = _coerce(base_cfg, dotted, v, f"axes.{name}", where)
                     _apply(base_cfg, {dotted: v}, f"axes.{name} = {v!r}", where)
+                    v = _coerce(base_cfg, dotted, v, f"axes.{name}", where)
                 except SweepError as exc:
                     if not report_all:
                         raise
