@@ -83,6 +83,13 @@ def cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_config(args: argparse.Namespace) -> int:
+    from .scenarios.describe import config_toml
+
+    print(config_toml(_config(args)), end="")
+    return 0
+
+
 def _print_compile(cfg: ScenarioConfig) -> None:
     if not cfg.compile:
         return
@@ -294,6 +301,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="aicbf", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="list the scenarios").set_defaults(func=cmd_list)
+
+    config = sub.add_parser(
+        "config", help="print a scenario's settings as TOML, one line of doc per key",
+        description="Print every setting of SCENARIO as a TOML [base] table with a comment line of doc above "
+                    "each key: the keys --set takes (e.g. --set law.alpha=2) and a sweep file's [base] table "
+                    "holds (docs/sweeps.md). Unset settings are printed commented out.")
+    _add_scenario(config)
+    config.set_defaults(func=cmd_config)
 
     run = sub.add_parser("run", help="run a scenario: summary.json, figures, TensorBoard events")
     _add_common(run, "runs/<scenario>/<mode>")

@@ -51,11 +51,15 @@ def robust_position_rows(
     """Robust rows ``Lg_h u + drift >= 0`` for every (scenario, external agent).
 
     Args:
-        x, f, g: local states ``(B, n)``, ``f(x)`` ``(B, n)``, ``g(x)`` ``(B, n, m)``.
+        x: local states ``(B, n)``.
+        f: ``f(x)`` ``(B, n)``.
+        g: ``g(x)`` ``(B, n, m)``.
         f_jacobian: ``df/dx`` ``(B, n, n)``.
         p_ext: the external positions ``(B, N, k)`` (measured).
-        v_hat, a_hat: velocity and acceleration estimates ``(B, N, k)``.
-        eps_v, eps_a: their error bounds ``(B, N)``.
+        v_hat: velocity estimates ``(B, N, k)``.
+        a_hat: acceleration estimates ``(B, N, k)``.
+        eps_v: the velocity estimates' error bounds ``(B, N)``.
+        eps_a: the acceleration estimates' error bounds ``(B, N)``.
         position_indices: the ``k`` position entries of ``x``.
         alpha1: inner class-K (linear, gain ``k1``); class_k: outer ``a``.
 

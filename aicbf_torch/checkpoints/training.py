@@ -41,7 +41,8 @@ def train_observer(
         out_path: the checkpoint to write (atomically), e.g. ``checkpoints/paper.safetensors``.
         overrides: dotted settings applied first, e.g. ``{"T": 5.0, "law.alpha": 2.0}``.
         network: a user approximator replacing ``config.observer.network``.
-        scenario, agents: save only these scenarios/agents (see :func:`save_observer`).
+        scenario: save only these scenarios (see :func:`save_observer`).
+        agents: save only these agents (see :func:`save_observer`).
         progress: show a progress bar.
 
     Returns:

@@ -48,7 +48,8 @@ class FallbackPolicy:
         input_dim: m.
         brake_gain: ``k_brake > 0``.
         velocity_indices: state entries braked by ``brake`` (one per input).
-        u_min, u_max: box ``(m,)`` with ``+-inf`` where absent.
+        u_min: lower side of the box ``(m,)``, ``-inf`` where absent.
+        u_max: upper side of the box ``(m,)``, ``+inf`` where absent.
     """
 
     def __init__(

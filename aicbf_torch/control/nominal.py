@@ -50,8 +50,10 @@ class PDNominal(NominalController):
     Args:
         destination: ``x_d`` ``(n,)`` or ``(B, n)``; ``p_d = x_d[position_indices]``,
             ``v_d = x_d[velocity_indices]``.
-        kp, kv: gains ``> 0``.
-        position_indices, velocity_indices: state entries of positions and velocities, one input per pair.
+        kp: position gain ``> 0``.
+        kv: velocity gain ``> 0``.
+        position_indices: state entries of the positions, one input per (position, velocity) pair.
+        velocity_indices: state entries of the velocities, one per position.
     """
 
     def __init__(

@@ -178,7 +178,8 @@ class CbfClfQP:
         p: weight of ``delta^2`` (paper: 0.5), ``> 0``.
         solver: a qpsolvers backend name (``qpsolvers.available_solvers``).
         slack_weight: weight of ``s^2`` in the relaxed problem, ``> 0``.
-        u_min, u_max: input box (number, ``m`` numbers or ``None``).
+        u_min: lower side of the input box (number, ``m`` numbers or ``None``).
+        u_max: upper side of the input box (number, ``m`` numbers or ``None``).
         solver_options: keyword options for the backend (override :data:`DEFAULT_SOLVER_OPTIONS`).
         active_tol: a row is active when its residual is ``<= active_tol * (1 + |rhs|)``.
         feasibility_tol: a returned point violating a row by more than ``feasibility_tol * (1 + |rhs|)``

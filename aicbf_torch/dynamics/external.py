@@ -20,8 +20,14 @@ class ExternalUAVs(AutonomousDynamics):
 
     Args:
         goals: ``(N, 2)`` or ``(B, N, 2)`` goal positions.
-        kp, kv, drag, swirl, maneuver_amp, maneuver_freq, maneuver_phase: scalars, ``(N,)``, or
-            ``(B, N)`` (one value per scenario and agent, a batch of distinct scenarios).
+        kp: goal gain; this and every gain below: a scalar, ``(N,)``, or ``(B, N)`` (one value per
+            scenario and agent, a batch of distinct scenarios).
+        kv: velocity damping.
+        drag: quadratic drag coefficient.
+        swirl: rate of the rotation about the goal.
+        maneuver_amp: amplitude of the time-varying maneuver.
+        maneuver_freq: its frequency.
+        maneuver_phase: its phase.
     """
 
     state_dim = 4

@@ -18,6 +18,17 @@ class LawConfig:
     sigma-modification leak [1/s] and ``w_max`` the parameter projection radius of any law.
     ``alpha = 1e-4`` is the paper's printed value (``PAPER_ALPHA``); its time scale is not given
     and it learns next to nothing in 10 s, so the default is larger (see docs/paper-mapping.md).
+
+    Attributes:
+        name: ``paper`` (eqs. 18-19) or ``static`` (the static-gradient baseline).
+        alpha: the learning rate of ``theta' = -alpha dJ/dtheta``.
+        delta_th: Algorithm 1's threshold: updates repeat while ``J > delta_th``.
+        max_iters: Algorithm 1's most updates per sample.
+        rho: the static law's e-modification gain (``static`` only).
+        derivative: the output-derivative estimate ``y'``: ``finite_difference``, ``filtered`` or ``exact``.
+        derivative_tau: time constant [s] of the ``filtered`` derivative.
+        sigma: sigma-modification leak ``theta' = ... - sigma theta`` [1/s] (0: off).
+        w_max: projection radius of each agent's parameters, ``|theta_i| <= w_max`` (unset: none).
     """
 
     name: str = "paper"

@@ -205,7 +205,8 @@ def run_montecarlo(
 
     Args:
         family: a seeded family (``random``, ``random-N``, ``maneuver``, each also ``/full-output``).
-        seeds, modes: what to run (modes from :data:`aicbf_torch.scenarios.MODES`).
+        seeds: the seeds to run.
+        modes: the modes to run each seed in (from :data:`aicbf_torch.scenarios.MODES`).
         T: the duration of every run [s].
         overrides: dotted settings applied to every scenario (not ``RESERVED`` ones); a rerun into the
             same folder resumes only rows of the same family, ``T`` and settings.

@@ -33,6 +33,21 @@ class ObserverConfig:
     neither, ``DEFAULT_POLES`` are placed. ``reference`` centres the linear model ``A`` at the origin
     (the paper) or at the initial estimate (the scenarios; see :class:`ObserverBank`). ``seed``
     draws the random features.
+
+    Attributes:
+        A: ``(n, n)`` Hurwitz matrix of the observer's linear model (eq. 3).
+        C: ``(p, n)`` output matrix, ``y = C z``; ``(C, A)`` must be observable.
+        H: ``(n, p)`` observer gain with ``A - H C`` Hurwitz (unset: placed at ``poles``).
+        poles: ``n`` eigenvalues of ``A - H C`` for pole placement (unset with ``H`` unset: ``DEFAULT_POLES``).
+        network: the approximator, ``linear_in_w`` (the paper's) or ``mlp``.
+        activation: ``tanh``, ``sigmoid``, ``relu``, ``softplus``, ``sin`` or ``rbf``.
+        width: neurons per hidden layer (the feature count ``l`` of ``linear_in_w``).
+        depth: hidden layers of ``mlp`` (``linear_in_w`` has one).
+        feature_scale: scale of ``linear_in_w``'s fixed random features ``V``, ``b``.
+        input_offset: subtracted from the estimate before the network, one value per state.
+        input_scale: the estimate is divided by it after the offset, one value per state.
+        seed: draws the random features and initial weights.
+        reference: ``origin`` (the paper's ``A zhat``) or ``initial_estimate`` (``A (zhat - zhat0)``).
     """
 
     A: list[list[float]] = field(default_factory=lambda: [row[:] for row in PAPER_A])

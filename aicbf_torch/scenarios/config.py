@@ -36,6 +36,19 @@ class ExternalConfig:
     ``z0`` ``(N, 4)``, ``goals`` ``(N, 2)``; the gains are scalars or one value per agent.
     ``estimate_offset`` ``(N, 4)`` or ``(4,)`` is added to ``z0`` to give the observers' initial
     estimates (a poor initial estimate is part of the Fig. 11 scenario).
+
+    Attributes:
+        z0: the external agents' true initial states ``[px, py, vx, vy]``, one row per agent ``(N, 4)``.
+        goals: each agent's goal position ``[px, py]`` ``(N, 2)``.
+        kp: gain of each agent's pull towards its goal [1/s^2] (one value, or one per agent).
+        kv: each agent's linear velocity damping [1/s].
+        drag: each agent's quadratic drag coefficient [1/m] (``-drag v |v|``).
+        swirl: rate of each agent's rotation about its goal [1/s^2] (autonomous; 0 for none).
+        maneuver_amp: amplitude of the time-varying maneuver ``a(t)`` [m/s^2] (0: no maneuver).
+        maneuver_freq: its angular frequency [rad/s].
+        maneuver_phase: its phase [rad].
+        estimate_offset: added to ``z0`` to give the observers' initial estimates, ``(N, 4)`` or ``(4,)``.
+        names: display names of the agents (default ``UAV-1`` ... ``UAV-N``).
     """
 
     z0: list[list[float]] = field(default_factory=list)
@@ -70,6 +83,35 @@ class ScenarioConfig:
     through ``torch.compile`` (built once per structure in a process; the same trajectories as eager to
     round-off). ``record_every`` keeps every k-th step in the record (the summary's metrics still fold
     in every step).
+
+    Attributes:
+        name: the scenario's name (a name of ``aicbf list``, or ``custom``).
+        description: one line on what the scenario shows.
+        T: duration of the run [s].
+        dt: control step [s]: the input and the learned weights are held over it (zero-order hold).
+        integrator: ``rk4`` (default) or ``euler``, for the local agent, the external agents and the observers.
+        compile: run the step's two torch halves through ``torch.compile``.
+        record_every: keep every k-th step in the record (the summary's metrics still see every step).
+        weight_snapshot_every: steps between the snapshots of the observers' weights (figures, stability).
+        seed: draws the random families' geometry and the batch jitter.
+        batch: number of scenario copies run in one batched computation.
+        batch_jitter: size [m] of the seeded uniform shift of each copy's external starts (copy 0 unshifted).
+        dtype: ``float64`` (default) or ``float32``.
+        device: the torch device, ``cpu``, ``cuda``, ``cuda:I`` or ``mps``.
+        local_model: the local agent's model: ``planar_uav``, ``double_integrator`` or ``paper_printed``.
+        x0: the local agent's initial state (planar UAV: ``[px, py, vx, vy]``).
+        x_goal: its destination ``x_d``, a full state.
+        nominal_kp: position gain of the nominal PD controller ``u_nom`` [1/s^2].
+        nominal_kv: its velocity gain [1/s].
+        goal_tolerance: distance [m] to the destination within which the goal counts as reached.
+        safety_radius: true position distance [m] below which a collision is counted.
+        mode: ``none``, ``cbf``, ``aicbf``, ``oracle``, ``raicbf`` or ``rcbf`` (see :data:`MODES`).
+        external: the external agents (:class:`ExternalConfig`).
+        observer: the observer bank (:class:`~aicbf_torch.observers.config.ObserverConfig`).
+        law: the learning law (:class:`~aicbf_torch.laws.config.LawConfig`).
+        learning: train the observers online (false: they run with their initial weights).
+        controller: the safety controller (:class:`~aicbf_torch.control.config.ControllerConfig`).
+        robust: the bounds of the robust modes (:class:`~aicbf_torch.control.config.RobustConfig`).
     """
 
     name: str = "custom"

@@ -69,8 +69,9 @@ class RobustSource:
     Args:
         mode: ``raicbf`` or ``rcbf``.
         bank: the observer bank (its ``C``; its model for ``raicbf``).
-        settings: :class:`~aicbf_torch.control.config.RobustConfig`.
-        position_indices, velocity_indices: the state layout of the external agents.
+        settings (RobustConfig): the bounds' settings (:class:`~aicbf_torch.control.config.RobustConfig`).
+        position_indices: the position entries of the external agents' state.
+        velocity_indices: the velocity entries of the external agents' state.
         dt: the control step.
     """
 

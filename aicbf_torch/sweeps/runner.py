@@ -483,7 +483,8 @@ def run_sweep(
         backend: ``local`` (spawned processes) or ``ray`` (tasks of a Ray cluster).
         address: ``ray`` only: the cluster address (default: start a local instance unless Ray is
             initialised already). Output paths must be on a file system the Ray workers share.
-        tensorboard, checkpoints: override the sweep file's settings.
+        tensorboard: override the sweep file's ``tensorboard`` setting.
+        checkpoints: override the sweep file's ``checkpoints`` setting.
         retry_failed: also redo runs whose row has status ``failed``.
         progress: a tqdm progress bar with ETA on stderr.
         report: write ``results.csv``, ``summary.md`` and ``plots/`` afterwards (also when stopped).
