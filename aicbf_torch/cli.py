@@ -62,8 +62,7 @@ def _add_scenario(p: argparse.ArgumentParser) -> None:
                    help="run the step's torch parts through torch.compile (the scenario's setting by default, off "
                         "in the shipped ones): the same trajectories to round-off, faster per step, a one-off "
                         "compile of seconds per structure and process, cached on disk for later processes")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a setting by dotted key, e.g. --set law.alpha=2 --set controller.r_min=0.4")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
 
 
 def _add_common(p: argparse.ArgumentParser, default_out: str) -> None:
@@ -297,8 +296,38 @@ def _check_unlocked(folder: Path) -> None:
     check_unlocked(folder)
 
 
+DESCRIPTION = ("Learning-based safe control of multi-agent systems: NN adaptive observers estimate the external "
+               "agents' states, and a CLF-CBF QP keeps the local agent safe. `aicbf COMMAND --help` describes each "
+               "command; docs/method.md describes the method.")
+"""What ``aicbf --help`` says above the list of commands."""
+
+DESCRIPTIONS = {
+    "list": "List the shipped scenarios and the seeded scenario families, one line each.",
+    "run": "Run a scenario in one mode and write summary.json, the paper's figures (PNG) and TensorBoard events "
+           "into the output folder. The scenario's barrier is position_hocbf (a position barrier of relative "
+           "degree 2 with the estimation margin) unless --set controller.barrier=... names another; see "
+           "docs/method.md.",
+    "compare": "Run a scenario in the modes none, cbf, aicbf, raicbf and oracle, print each run's collisions, "
+               "minimum distance and goal error, and draw the comparison of the paper's Fig. 11.",
+    "claims": "Run the shipped scenarios the paper's claims need (about twenty 10 s runs) and print the table of "
+              "each claim, what was measured and whether it is reproduced; --update rewrites the table in a "
+              "markdown file.",
+    "montecarlo": "Run many seeded scenarios of a family in every mode as batched computations and write the "
+                  "collision and goal rates with 95 % Wilson intervals (results.jsonl, montecarlo.json, "
+                  "montecarlo.md, montecarlo.png). A folder of the same family, --T and --set resumes.",
+    "train-observer": "Run a scenario with learning on and save its trained observer bank as a safetensors "
+                      "checkpoint, which `aicbf run --observer-checkpoint PATH` warm-starts from.",
+    "bench": "Measure the per-step cost of the closed loop, eager and compiled, against the JAX peer and a "
+             "numpy + cvxpy reference; prints a table and writes the figures as JSON with --out.",
+}
+"""The description each command's ``--help`` prints (the ones its parser does not set itself)."""
+
+SET_HELP = ("override a setting by dotted key, e.g. --set law.alpha=2 --set controller.r_min=0.4; "
+            "`aicbf config SCENARIO` lists every key with its value and doc")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="aicbf", description=__doc__)
+    parser = argparse.ArgumentParser(prog="aicbf", description=DESCRIPTION)
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="list the scenarios").set_defaults(func=cmd_list)
 
@@ -336,7 +365,8 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--out", help="output folder (default runs/montecarlo/<family>); a folder of the same family, "
                     "--T and --set resumes, another run's is refused unless --overwrite")
     mc.add_argument("--overwrite", action="store_true", help="replace the contents of a non-empty output folder")
-    mc.add_argument("--set", action="append", metavar="KEY=VALUE", help="a setting for every scenario")
+    mc.add_argument("--set", action="append", metavar="KEY=VALUE", help="a setting for every scenario by dotted "
+                    "key, e.g. --set law.alpha=2; `aicbf config FAMILY` lists every key with its value and doc")
     mc.add_argument("--workers", type=int, default=1, help="processes (local) or Ray tasks (default 1)")
     mc.add_argument("--backend", choices=("local", "ray"), default="local")
     mc.add_argument("--chunk", type=int, help="scenarios per batched run (default: seeds / workers, at most 250)")
@@ -356,6 +386,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--out", required=True, help="checkpoint file (.safetensors)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.set_defaults(func=cmd_train_observer)
+    for name, command in sub.choices.items():
+        if not command.description and name in DESCRIPTIONS:
+            command.description = DESCRIPTIONS[name]
     return parser
 
 

@@ -136,12 +136,32 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     return 1 if outcome.failed else 0
 
 
+ABLATE_DESCRIPTION = """\
+Run every configuration of a sweep file (a TOML file of [sweep], [base] and [axes] tables, see
+docs/sweeps.md) on local processes or Ray tasks, and write one row per run to DIR/results.jsonl,
+then results.csv, summary.md and plots/ (TensorBoard events under DIR/tb, with --checkpoints the
+trained observers under DIR/checkpoints).
+
+Every configuration is built before anything runs, so a bad key or value is refused up front
+(--dry-run only checks the file and lists its runs). `aicbf config SCENARIO` prints every
+setting the [base] and [axes] tables can set.
+
+Resuming: --out may be new, empty or hold the same sweep, whose finished runs are skipped
+(--retry-failed redoes the failed ones); another sweep's folder is refused unless --overwrite.
+A stopped sweep keeps its finished runs: run the same command again to go on.
+
+Exit codes: 0 every run finished, 1 some runs failed, 2 a bad sweep file or option,
+128 + the signal when SIGTERM or SIGINT stopped the sweep.
+"""
+"""What ``aicbf ablate --help`` prints above the options."""
+
+
 def add_ablate_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``ablate`` to ``subparsers`` (from ``parser.add_subparsers()``); returns its parser."""
     p = subparsers.add_parser(
         "ablate",
         help="run a sweep file (grid or random axes) locally or on Ray; resumable",
-        description=__doc__,
+        description=ABLATE_DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("sweep", type=Path, help="the sweep file (TOML), e.g. notebooks/sweeps/activation_width.toml")
@@ -152,7 +172,8 @@ def add_ablate_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
     p.add_argument("--backend", choices=BACKENDS, default="local", help="local processes (default) or Ray tasks")
     p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a [base] setting, e.g. --set T=2.0 (changes the run ids)")
+                   help="override a [base] setting by dotted key, e.g. --set T=2.0 (changes the run ids); "
+                   "`aicbf config SCENARIO` lists every key with its value and doc")
     p.add_argument("--checkpoints", action="store_true", help="save every trained observer bank")
     p.add_argument("--no-tensorboard", action="store_true", help="skip the per-run TensorBoard events")
     p.add_argument("--retry-failed", action="store_true", help="redo the runs recorded as failed")
