@@ -1,6 +1,5 @@
 site_name: aicbf-torch
 site_description: NN adaptive observers and adaptive interplay control barrier functions (AI-CBF) in PyTorch
-repo_url: ""
 docs_dir: docs
 strict: true
 theme:
@@ -56,3 +55,6 @@ plugins:
             merge_init_into_class: true
             show_signature_annotations: false
             filters: ["!^_"]
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
