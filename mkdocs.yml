@@ -47,6 +47,8 @@ plugins:
         python:
           paths: [.]
           options:
+            extensions:
+              - scripts/griffe_rst_roles.py:RstRoles
             docstring_style: google
             show_source: false
             show_root_heading: true
