@@ -1,4 +1,4 @@
-"""The ``aicbf`` command line: list, run, compare, montecarlo, train-observer, claims, ablate, bench."""
+"""The ``aicbf`` command line: list, config, run, compare, montecarlo, train-observer, claims, ablate, bench."""
 
 from __future__ import annotations
 
