@@ -1,6 +1,7 @@
 """The gymnasium environment and the safety filter (aicbf_torch.envs)."""
 
 import ast
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -207,3 +208,17 @@ def test_the_scenario_input_box_bounds_the_actions():
     assert env.true_state()[0][0, 2:].tolist() == pytest.approx([0.02, -0.03], rel=1e-2)  # clipped to the box
     unboxed = AICBFEnv("paper")
     assert unboxed.config.controller.u_max == [DEFAULT_ACTION_BOUND] * 2  # the QP keeps to the action space
+
+
+def test_the_package_docstring_example_runs_and_shows_what_it_says(capsys):
+    block = aicbf_torch.envs.__doc__.split("::\n", 1)[1]
+    lines = []
+    for line in block.splitlines():
+        if line.strip() and not line.startswith("    "):
+            break
+        lines.append(line)
+    exec(textwrap.dedent("\n".join(lines)), {})
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("raw collision: True") and out[1].startswith("filtered collision: False"), out
+    for line in out:
+        assert line in aicbf_torch.envs.__doc__.replace("\n", " ").replace("  ", " "), line

@@ -30,12 +30,16 @@ Importing it registers these environment ids:
             env = SafetyFilter(env, mode="aicbf")
         goal = env.unwrapped.goal
         obs, info = env.reset(seed=0)
-        done = False
+        closest, collided, done = info["min_distance"], False, False
         while not done:
             obs, reward, terminated, truncated, info = env.step(straight_at_goal(obs, goal))
+            closest, collided = min(closest, info["min_distance"]), collided or info["collision"]
             done = terminated or truncated
-        print("filtered" if filtered else "raw", "collision:", info["collision"],
-              "min distance:", round(info["min_distance"], 2))
+        print("filtered" if filtered else "raw", f"collision: {collided}, closest: {closest:.2f} m, "
+              f"t = {info['t']:.2f} s")
+
+It prints ``raw collision: True, closest: 0.49 m, t = 1.20 s`` and ``filtered collision: False, closest:
+1.55 m, t = 2.00 s``; docs/safety-filter.md has more policies and seeds.
 """
 
 from __future__ import annotations
