@@ -1,6 +1,8 @@
 """The gymnasium environment and the safety filter (aicbf_torch.envs)."""
 
 import ast
+import importlib
+import sys
 import textwrap
 from pathlib import Path
 
@@ -8,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-gym = pytest.importorskip("gymnasium")
+gym = pytest.importorskip("gymnasium", reason="the environments need the gym extra: pip install -e .[gym]")
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
@@ -58,6 +60,14 @@ def test_only_the_envs_package_imports_gymnasium():
                 if not path.is_relative_to(root / "envs"):
                     importers.append(path.relative_to(root).as_posix())
     assert importers and all(name.startswith("envs/") for name in importers), importers
+
+
+def test_without_gymnasium_the_import_names_the_extra(monkeypatch):
+    for name in [m for m in sys.modules if m == "aicbf_torch.envs" or m.startswith("aicbf_torch.envs.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "gymnasium", None)  # an import of gymnasium now fails
+    with pytest.raises(ImportError, match=r"pip install 'aicbf-torch\[gym\]'"):
+        importlib.import_module("aicbf_torch.envs")
 
 
 @pytest.mark.parametrize("env_id", ["aicbf/PaperFullOutput-v0", "aicbf/Random-v0"])

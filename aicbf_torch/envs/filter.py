@@ -23,7 +23,7 @@ reports the true distances.
 from __future__ import annotations
 
 import copy
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -87,7 +87,7 @@ class SafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray], 
     @property
     def world(self) -> AICBFEnv:
         """The wrapped :class:`AICBFEnv`."""
-        return self.env.unwrapped  # type: ignore[return-value]
+        return cast(AICBFEnv, self.env.unwrapped)
 
     @property
     def qp_counters(self) -> dict[str, int]:
