@@ -232,3 +232,23 @@ def test_the_package_docstring_example_runs_and_shows_what_it_says(capsys):
     assert out[0].startswith("raw collision: True") and out[1].startswith("filtered collision: False"), out
     for line in out:
         assert line in aicbf_torch.envs.__doc__.replace("\n", " ").replace("  ", " "), line
+
+
+def test_a_given_bank_starts_every_episode_and_is_not_changed():
+    bank = get_scenario("paper/full-output").build_observers()  # a stand-in for a loaded checkpoint
+    with torch.no_grad():
+        for p in bank.approximator.parameters():
+            p.add_(0.01)
+    before = {k: v.clone() for k, v in bank.state_dict().items()}
+    env = SafetyFilter(gym.make("aicbf/PaperFullOutput-v0", T=0.2), bank=bank)
+    errors = []
+    for _ in range(2):
+        env.reset()
+        for _ in range(10):
+            info = env.step(np.zeros(2))[4]
+        errors.append(info["estimation_error"])
+        learned = env.simulation.bank.approximator.parameters()
+        assert any(not torch.equal(p, q) for p, q in zip(learned, bank.approximator.parameters(), strict=True))
+    np.testing.assert_array_equal(errors[0], errors[1])
+    for key, value in bank.state_dict().items():
+        torch.testing.assert_close(value, before[key], rtol=0, atol=0)
