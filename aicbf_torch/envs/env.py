@@ -308,10 +308,10 @@ def _side(value: float | list[float] | None, m: int, default: float, name: str) 
     """One side of the input box ``(m,)``: the scenario's value, ``default`` where it is ``None`` or infinite."""
     if value is None:
         return np.full(m, default)
-    side = np.broadcast_to(np.asarray(value, dtype=np.float64), (m,)) if np.ndim(value) == 0 or len(value) == m \
-        else None
-    if side is None:
-        raise ConfigError(f"controller.{name} = {value!r} has {len(value)} values; the local agent has {m} inputs")
+    side = np.asarray(value, dtype=np.float64)
+    if side.ndim > 1 or (side.ndim == 1 and side.shape[0] != m):
+        raise ConfigError(f"controller.{name} = {value!r} has {side.size} values; the local agent has {m} inputs")
+    side = np.broadcast_to(side, (m,))
     return np.where(np.isfinite(side), side, default)
 
 
