@@ -10,6 +10,7 @@ nav:
   - Paper to code: paper-mapping.md
   - Reproduction: reproduction.md
   - Sweeps: sweeps.md
+  - Safety filter (gymnasium): safety-filter.md
   - Performance: performance.md
   - Reliability: reliability.md
   - API reference:
@@ -24,6 +25,7 @@ nav:
       - Checkpoints: api/checkpoints.md
       - Monte Carlo: api/montecarlo.md
       - Sweeps: api/sweeps.md
+      - Environments: api/envs.md
 not_in_nav: |
   claims.json
 validation:
