@@ -29,11 +29,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from ..barriers.validation import check_all_finite
-from ..control.rows import RowsAndCLF
 from ..exceptions import ConfigError, MeasurementError, ShapeError
 from ..observers.bank import ObserverBank
-from ..sim.closed_loop import LoopParts, Simulation, build_simulation, prepare
+from ..sim.closed_loop import LoopParts, Simulation, build_simulation, control_step, prepare
 from .adapters import drop_goal_row
 from .env import AICBFEnv
 
@@ -111,7 +109,7 @@ class SafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray], 
         if self.simulation is None:
             raise ConfigError("the safety filter has no episode yet: call reset() before step()")
         sim, parts, world = self.simulation, self._parts, self.world
-        bank, controller = sim.bank, sim.controller
+        bank = sim.bank
         raw = self._raw_action(action)
         x, z = world.true_state()
         tt = torch.tensor(world.t, dtype=x.dtype, device=x.device)
@@ -123,21 +121,8 @@ class SafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray], 
         if y_dot is not None:
             bank.check_finite("output derivative y_dot", y_dot)
         u_nom = torch.as_tensor(raw, dtype=x.dtype, device=x.device).unsqueeze(0)  # (1, m)
-        if parts.robust is None:
-            needs_history = parts.control.signals.needs_history
-            steady = y_dot is not None and (self._history[1] is not None or not needs_history)
-            control = parts.control_steady if steady else parts.control
-            out, self._history = control(x, z, z_dot, y, y_dot, tt, self._history)
-            rows, clf_terms, f, g = RowsAndCLF.unpack(out["rows"])
-            check_all_finite([("f(x)", f), ("g(x)", g)])
-            result = controller.solve(x, rows, clf_terms, u_nom)
-            zhat_dot = out["zhat_dot"]
-        else:
-            law_result = sim.law.checked_step(y, y_dot) if sim.law is not None else None
-            zhat_dot = law_result.rates if law_result is not None and law_result.rates is not None else None
-            if zhat_dot is None:
-                zhat_dot = bank.rates(bank.zhat, y)  # (1, N, n)
-            result = controller.step_robust(x, parts.robust(y), u_nom=u_nom)
+        step, self._history = control_step(sim, parts, x, z, z_dot, y, y_dot, tt, self._history, u_nom=u_nom)
+        result, zhat_dot = step.result, step.zhat_dot
         space = self.action_space
         applied = np.clip(result.u[0].cpu().numpy(), space.low, space.high).astype(space.dtype)
         world.carry_observers(bank, zhat_dot)

@@ -36,7 +36,7 @@ from ..compiling import compiled
 from ..control.clf import CLFTerms
 from ..control.controller import SafetyController
 from ..control.nominal import PDNominal
-from ..control.qp import QPStatus
+from ..control.qp import QPResult, QPStatus
 from ..control.rows import RowsAndCLF
 from ..dynamics.external import ExternalUAVs
 from ..dynamics.local import LOCAL_MODELS
@@ -48,7 +48,7 @@ from ..observers.bank import ObserverBank
 from ..resources import check_resources
 from .metrics import RunningMetrics
 from .record import SimulationRecord
-from .robust import RobustSource
+from .robust import RobustSignals, RobustSource
 from .signals import SignalSource
 from .step import ControlHalf, Plant, true_pair_values
 
@@ -339,6 +339,92 @@ class _NoTimer:
 _NULL = contextlib.nullcontext()
 
 
+@dataclass
+class ControlStep:
+    """What one control step decided, for ``B`` scenarios and ``N`` external agents.
+
+    Attributes:
+        result: the QP's :class:`~aicbf_torch.control.qp.QPResult` (``u`` ``(B, m)`` to apply).
+        zhat: the estimates the rows used ``(B, N, n)``; zhat_dot: the observers' rates ``(B, N, n)``.
+        margin: the estimation margin ``(B, N)``; objective: the law's objective before its update ``(B, N)``.
+        h_true: the safety barrier on the true states ``(B, N)``; distance: the true pair distances ``(B, N)``.
+        robust: the robust modes' signals (bounded velocity and acceleration estimates), else ``None``.
+    """
+
+    result: QPResult
+    zhat: torch.Tensor
+    zhat_dot: torch.Tensor
+    margin: torch.Tensor
+    objective: torch.Tensor
+    h_true: torch.Tensor
+    distance: torch.Tensor
+    robust: RobustSignals | None = None
+
+
+def control_step(
+    sim: Simulation,
+    parts: LoopParts,
+    x: torch.Tensor,
+    z: torch.Tensor,
+    z_dot: torch.Tensor,
+    y: torch.Tensor,
+    y_dot: torch.Tensor | None,
+    t: torch.Tensor,
+    history: tuple,
+    *,
+    u_nom: torch.Tensor | None = None,
+    section: StepTimer | _NoTimer | None = None,
+    timer: StepTimer | None = None,
+) -> tuple[ControlStep, tuple]:
+    """One control step of the run: the law's update, the observers' rates, the rows and the QP.
+
+    Args:
+        sim: the run.
+        parts: the halves :func:`prepare` built for it.
+        x: local states ``(B, n)``.
+        z: external states ``(B, N, n)`` (read only by the oracle and the true-state values).
+        z_dot: their rates ``(B, N, n)`` (the oracle's).
+        y: outputs ``(B, N, p)``.
+        y_dot: their derivative estimate (``None`` before the estimator has one).
+        t: the time, a 0-d tensor.
+        history: the margin's sample history, ``(None, None)`` at the start, passed back each step.
+        u_nom: nominal inputs ``(B, m)`` replacing the controller's (a policy's action through a safety filter).
+        section: the loop's step timer (sections ``control`` and ``qp``).
+        timer: the step timer whose QP hook sees every QP's inputs.
+
+    Returns:
+        the :class:`ControlStep` and the history for the next step.
+    """
+    section = section if section is not None else _NoTimer()
+    controller, bank = sim.controller, sim.bank
+    if parts.robust is None:
+        needs_history = parts.control.signals.needs_history
+        steady = y_dot is not None and (history[1] is not None or not needs_history)
+        with section("control"):
+            out, history = (parts.control_steady if steady else parts.control)(x, z, z_dot, y, y_dot, t, history)
+        with section("qp"):
+            rows, clf_terms, f, g = RowsAndCLF.unpack(out["rows"])
+            check_all_finite([("f(x)", f), ("g(x)", g)])
+            u_in = out["u_nom"] if u_nom is None else u_nom
+            result = controller.solve(x, rows, clf_terms, u_in)
+        if timer is not None:
+            timer.on_qp(rows, clf_terms, u_in, controller.config.clf_rate)
+        step = ControlStep(result, out["zhat"], out["zhat_dot"], out["margin"], out["objective"], out["h_true"],
+                           out["distance"])
+        return step, history
+    law_result = sim.law.checked_step(y, y_dot) if sim.law is not None else None
+    zhat_dot = law_result.rates if law_result is not None and law_result.rates is not None else None
+    if zhat_dot is None:
+        zhat_dot = bank.rates(bank.zhat, y)  # (B, N, n)
+    zhat = bank.zhat.clone()
+    rsig = parts.robust(y)
+    result = controller.step_robust(x, rsig, u_nom=u_nom)
+    margin = estimation_margin(y - zhat @ bank.C.T, controller.config.gamma)  # (B, N)
+    objective = law_result.objective_before if law_result is not None else torch.zeros_like(margin)
+    h_true, distance = true_pair_values(sim.safety_barrier, x, z, parts.position)
+    return ControlStep(result, zhat, zhat_dot, margin, objective, h_true, distance, rsig), history
+
+
 @torch.no_grad()
 def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | None = None) -> SimulationResult:
     """Run ``sim`` for ``config.T`` seconds; see the module docstring for one step. ``timer`` collects the
@@ -361,12 +447,10 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
         from tqdm.auto import tqdm
 
         iterator = tqdm(iterator, desc=cfg.name, unit="step", leave=False)
-    robust = parts.robust
     vel_sel = list(controller.config.velocity_indices)
     unbounded = x.new_full((cfg.batch, cfg.n_agents), math.nan)  # (B, N): no robust bound in this mode
     bounds = (unbounded,) * 5
     history: tuple = (None, None)
-    needs_history = parts.control is not None and parts.control.signals.needs_history
     per_scenario_nonfinite = torch.zeros(cfg.batch, dtype=torch.long)
     implausible = torch.zeros(cfg.batch, dtype=torch.long, device=x.device)  # (B,) steps with |u_i| > u_plausible
     u_plausible = controller.config.u_plausible
@@ -381,36 +465,17 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
             y_dot = sim.derivative.update(y, z_dot @ CT) if sim.derivative is not None else None
             if y_dot is not None:
                 bank.check_finite("output derivative y_dot", y_dot)
-        if robust is None:
-            steady = y_dot is not None and (history[1] is not None or not needs_history)
-            with section("control"):
-                out, history = (parts.control_steady if steady else parts.control)(x, z, z_dot, y, y_dot, tt,
-                                                                                  history)
-            with section("qp"):
-                rows, clf_terms, f, g = RowsAndCLF.unpack(out["rows"])
-                check_all_finite([("f(x)", f), ("g(x)", g)])
-                result = controller.solve(x, rows, clf_terms, out["u_nom"])
-            if timer is not None:
-                timer.on_qp(rows, clf_terms, out["u_nom"], controller.config.clf_rate)
-            zhat, zhat_dot, margin, objective = out["zhat"], out["zhat_dot"], out["margin"], out["objective"]
-            h_true, distance = out["h_true"], out["distance"]
-        else:
-            law_result = sim.law.checked_step(y, y_dot) if sim.law is not None else None
-            zhat_dot = law_result.rates if law_result is not None and law_result.rates is not None else None
-            if zhat_dot is None:
-                zhat_dot = bank.rates(bank.zhat, y)  # (B, N, n)
-            zhat = bank.zhat.clone()
-            rsig = robust(y)
-            result = controller.step_robust(x, rsig)
+        step, history = control_step(sim, parts, x, z, z_dot, y, y_dot, tt, history, section=section, timer=timer)
+        result, zhat, zhat_dot = step.result, step.zhat, step.zhat_dot
+        margin, objective, h_true, distance = step.margin, step.objective, step.h_true, step.distance
+        if step.robust is not None:
+            rsig = step.robust
             err_v = torch.linalg.vector_norm(z[..., vel_sel] - rsig.v_hat, dim=-1)  # (B, N)
             err_a = torch.linalg.vector_norm(z_dot[..., vel_sel] - rsig.a_hat, dim=-1)  # (B, N)
             metrics.update_bounds(err_v <= rsig.eps_v + 1e-9, err_a <= rsig.eps_a + 1e-9, rsig.model_predictor)
             # the rows' worst-case terms: -eps_a in psi' and -eps_v (psi) and -k1 eps_v (psi') through a(psi)
             gains = controller.alpha1.gain + getattr(controller.class_k, "gain", 1.0)
             bounds = (rsig.eps_v, rsig.eps_a, err_v, err_a, rsig.eps_a + gains * rsig.eps_v)
-            margin = estimation_margin(y - zhat @ CT, controller.config.gamma)  # (B, N)
-            objective = law_result.objective_before if law_result is not None else torch.zeros_like(margin)
-            h_true, distance = true_pair_values(sim.safety_barrier, x, z, pos)
         with section("metrics"):
             u = result.u
             h_est = result.h if controller.barrier.produces_rows and result.h is not None else h_true
