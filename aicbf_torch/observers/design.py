@@ -92,12 +92,37 @@ def has_full_column_rank(C: np.ndarray) -> bool:
     return int(np.linalg.matrix_rank(C)) == C.shape[1]
 
 
+_RANK_CASES_WARNED: set[tuple[tuple[int, ...], int]] = set()
+"""The ``(C.shape, rank)`` cases this process has warned about."""
+
+
+def _filter_action(text: str, category: type[Warning]) -> str:
+    """The action of the first warnings filter (of any module) matching ``text`` and ``category``."""
+    for action, message, klass, module, _lineno in warnings.filters:
+        if issubclass(category, klass) and module is None and (message is None or message.match(text)):
+            return action
+    return "default"
+
+
 def warn_if_output_hides_states(C: np.ndarray) -> None:
-    """Warn that law (19) adapts only the output-visible rows when ``C`` lacks full column rank."""
-    if not has_full_column_rank(C):
-        warnings.warn(
-            f"C of shape {C.shape} has no full column rank: the paper's law (19), W' = alpha phi e^T C, "
-            "adapts only the output-visible rows of W^T phi; the unmeasured states are estimated by A and "
-            "H alone. Use law='static' (adapts all rows through A_c^-1) or measure the full state.",
-            stacklevel=3,
-        )
+    """Warn that law (19) adapts only the output-visible rows when ``C`` lacks full column rank.
+
+    The warning is shown once per process for each shape and rank of ``C`` (a scenario run many times
+    in one process warns at its first run), unless a warnings filter asks for every occurrence
+    (``"always"``, as ``pytest.warns`` sets, or ``"error"``); a warning an ``"ignore"`` filter hides
+    does not count as shown.
+    """
+    if has_full_column_rank(C):
+        return
+    text = (
+        f"C of shape {C.shape} has no full column rank: the paper's law (19), W' = alpha phi e^T C, "
+        "adapts only the output-visible rows of W^T phi; the unmeasured states are estimated by A and "
+        "H alone. Use law='static' (adapts all rows through A_c^-1) or measure the full state."
+    )
+    case = (tuple(C.shape), int(np.linalg.matrix_rank(C)))
+    action = _filter_action(text, UserWarning)
+    if case in _RANK_CASES_WARNED and action not in ("always", "error"):
+        return
+    if action != "ignore":
+        _RANK_CASES_WARNED.add(case)
+    warnings.warn(text, UserWarning, stacklevel=3)
