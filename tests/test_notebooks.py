@@ -1,25 +1,47 @@
-"""The notebooks are stored without outputs and execute without error in their quick configuration."""
+"""The notebooks are stored without outputs, have a parameters cell, and execute with small parameters."""
 
 from __future__ import annotations
 
+import ast
 import json
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
 nbformat = pytest.importorskip("nbformat", reason="the notebook tests need the dev extra: pip install -e .[dev]")
-nbclient = pytest.importorskip("nbclient", reason="the notebook tests need the dev extra: pip install -e .[dev]")
+papermill = pytest.importorskip("papermill", reason="the notebook tests need the dev extra: pip install -e .[dev]")
 pytest.importorskip("ipykernel", reason="the notebook tests need the dev extra: pip install -e .[dev]")
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
-NAMES = ["01_paper_reproduction", "02_observer_ablation", "03_checkpoints"]
 KERNEL = "aicbf-test-python"
+SMALL: dict[str, dict] = {
+    "01_paper_reproduction": {"T": 0.5, "FIG11_T": 0.3, "TENSORBOARD": False},
+    "02_observer_ablation": {"SEEDS": [0], "T": 0.2, "WORKERS": 1},
+    "03_checkpoints": {"T_TRAIN": 0.5, "T_RUN": 0.3, "WINDOW": 0.1},
+    "04_your_observer": {"T_TRAIN": 0.5, "SEEDS": [0, 1, 2], "T_MC": 0.3},
+}
+"""Each notebook's parameters for the test: short runs, few seeds."""
+WRITES: dict[str, list[str]] = {
+    "01_paper_reproduction": ["summary.json", "fig4_snapshots.png", "fig5_trajectories.png", "fig6a_estimates.png",
+                              "fig7_weights.png", "fig8_tracking.png", "fig9_barriers.png", "fig10_delta.png",
+                              "fig11/fig11_comparison.png", "fig11/comparison.json"],
+    "02_observer_ablation": ["*/results.jsonl", "*/summary.md", "*/estimation_error.png"],
+    "03_checkpoints": ["paper-full-output.safetensors", "warm_start.png"],
+    "04_your_observer": ["my_observer.safetensors", "montecarlo.json", "montecarlo.md", "montecarlo.png"],
+}
+"""What each notebook writes under ``OUT/<notebook>/`` (glob patterns)."""
+NAMES = sorted(SMALL)
+
+
+def test_every_notebook_is_tested():
+    assert sorted(p.stem for p in NOTEBOOKS.glob("*.ipynb")) == NAMES == sorted(WRITES)
 
 
 @pytest.fixture(scope="module")
 def kernel_name(tmp_path_factory: pytest.TempPathFactory) -> str:
-    """A kernel spec that runs ipykernel on this interpreter, so no installed kernel spec is needed."""
+    """A kernel spec that runs ipykernel on this interpreter (inheriting the environment, so PYTHONPATH too)."""
     root = tmp_path_factory.mktemp("jupyter")
     spec = root / "kernels" / KERNEL
     spec.mkdir(parents=True)
@@ -34,6 +56,14 @@ def kernel_name(tmp_path_factory: pytest.TempPathFactory) -> str:
     mp.undo()
 
 
+def parameter_names(book) -> set[str]:
+    """The names the first code cell (which must be tagged ``parameters``) assigns."""
+    cell = next(c for c in book.cells if c.cell_type == "code")
+    assert "parameters" in cell.metadata.get("tags", []), "the first code cell must be tagged 'parameters'"
+    return {target.id for node in ast.parse(cell.source).body if isinstance(node, ast.Assign)
+            for target in node.targets if isinstance(target, ast.Name)}
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_notebook_is_stored_without_outputs(name: str):
     book = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
@@ -43,17 +73,33 @@ def test_notebook_is_stored_without_outputs(name: str):
             assert cell.outputs == [] and cell.execution_count is None, f"{name}: strip the outputs"
 
 
+@pytest.mark.parametrize("name", NAMES)
+def test_notebook_has_a_parameters_cell_and_no_hidden_switches(name: str):
+    book = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
+    names = parameter_names(book)
+    assert "OUT" in names and set(SMALL[name]) <= set(names), f"{name}: the test overrides unknown parameters"
+    source = "\n".join(c.source for c in book.cells)
+    for hidden in ("os.environ", "simplefilter", "filterwarnings", "AICBF_NOTEBOOK"):
+        assert hidden not in source, f"{name}: {hidden} hides a switch or warnings from the reader"
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", NAMES)
-def test_notebook_executes(name: str, kernel_name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
-    monkeypatch.setenv("AICBF_NOTEBOOK_QUICK", "1")
-    monkeypatch.setenv("AICBF_NOTEBOOK_OUT", str(tmp_path))
-    monkeypatch.setenv("PYTHONWARNINGS", "ignore")
-    book = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
-    client = nbclient.NotebookClient(
-        book, kernel_name=kernel_name, timeout=300, resources={"metadata": {"path": str(NOTEBOOKS)}}
+def test_notebook_executes_with_small_parameters(name: str, kernel_name: str, tmp_path: Path):
+    out = tmp_path / "out"
+    started = time.perf_counter()
+    book = papermill.execute_notebook(
+        str(NOTEBOOKS / f"{name}.ipynb"), str(tmp_path / f"{name}.ipynb"),
+        parameters={**SMALL[name], "OUT": str(out)}, kernel_name=kernel_name, cwd=str(NOTEBOOKS),
+        progress_bar=False, execution_timeout=300,
     )
-    client.execute()
-    errors = [o for c in book.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
-    assert not errors
-    assert any(tmp_path.iterdir()), f"{name} wrote nothing under AICBF_NOTEBOOK_OUT"
+    elapsed = time.perf_counter() - started
+    outputs = [o for c in book.cells if c.cell_type == "code" for o in c.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    assert any("injected-parameters" in c.metadata.get("tags", []) for c in book.cells)
+    folder = out / name
+    missing = [pattern for pattern in WRITES[name] if not list(folder.glob(pattern))]
+    assert not missing, f"{name} did not write {missing} under {folder}"
+    images = [o for o in outputs if "image/png" in o.get("data", {})]
+    assert images, f"{name} showed no figure"
+    print(f"{name}: executed in {elapsed:.1f} s")
