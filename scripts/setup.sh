@@ -9,7 +9,7 @@ if ! "$PY" -c "import torch" >/dev/null 2>&1; then
     "$PY" -m pip install --quiet "torch==2.13.0"
 fi
 if [ "${1:-}" = "--dev" ]; then
-    "$PY" -m pip install --quiet -e ".[dev,ray,bench,peers]"
+    "$PY" -m pip install --quiet -e ".[dev,ray,bench,peers,export]"
 else
     "$PY" -m pip install --quiet -e .
 fi

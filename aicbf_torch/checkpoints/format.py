@@ -221,7 +221,9 @@ def read_regular_file(path: str | os.PathLike, what: str = "checkpoint") -> byte
     try:
         st = os.stat(path)
     except FileNotFoundError:
-        raise CheckpointError(f"{what} {name!r} does not exist; check the path or {_REMAKE}") from None
+        raise CheckpointError(
+            f"{what} {name!r} does not exist; check the path{_shipped_hint(what)} or {_REMAKE}"
+        ) from None
     except OSError as exc:
         raise CheckpointError(f"cannot read {what} {name!r}: {exc.strerror or exc}") from None
     _require_regular(name, st.st_mode, what)
@@ -253,6 +255,15 @@ def read_regular_file(path: str | os.PathLike, what: str = "checkpoint") -> byte
                 got += n
         del buffer[got:]
         return bytes(buffer)
+
+
+def _shipped_hint(what: str) -> str:
+    if what != "checkpoint":
+        return ""
+    from ..data import shipped_names
+
+    names = shipped_names("checkpoints")
+    return f", name a shipped checkpoint ({', '.join(names)})" if names else ""
 
 
 def _require_regular(name: str, mode: int, what: str) -> None:

@@ -330,7 +330,14 @@ def _nested_shape(value: Any) -> list[int] | None:
 
 
 def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], CheckpointInfo]:
-    """The verified tensors and :class:`CheckpointInfo` of ``path`` (no module is built)."""
+    """The verified tensors and :class:`CheckpointInfo` of ``path`` (no module is built).
+
+    A ``path`` that does not exist but names a shipped checkpoint (``paper``,
+    ``checkpoints/paper.safetensors``, see :func:`aicbf_torch.data.resolve`) reads the shipped copy.
+    """
+    from ..data import resolve
+
+    path = resolve("checkpoints", path)
     tensors, metadata = read_container(path)
     return tensors, _info(str(path), tensors, metadata)
 

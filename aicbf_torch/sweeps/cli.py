@@ -16,6 +16,7 @@ import os
 import sys
 from pathlib import Path
 
+from ..data import resolve
 from ..exceptions import AicbfError, ConfigError, SweepError
 from ..outputs import Owner, output_path, prepare_output_dir
 from ..scenarios import parse_value
@@ -104,7 +105,8 @@ def cmd_ablate(args: argparse.Namespace) -> int:
 
     try:
         out = output_path(args.out)
-        sweep = load_sweep(args.sweep, base_overrides=_parse_sets(args.set or []), report_all=args.dry_run)
+        sweep = load_sweep(resolve("sweeps", args.sweep), base_overrides=_parse_sets(args.set or []),
+                           report_all=args.dry_run)
         if args.dry_run:
             return _dry_run(sweep)
         if args.workers is not None and args.workers < 1:
@@ -144,7 +146,8 @@ def add_ablate_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("sweep", type=Path, help="the sweep file (TOML), e.g. notebooks/sweeps/activation_width.toml")
+    p.add_argument("sweep", type=Path, help="the sweep file (TOML), e.g. notebooks/sweeps/activation_width.toml; "
+                   "from any folder a shipped sweep by name, e.g. quick or activation_width")
     p.add_argument("--out", required=True, help="sweep folder: results.jsonl, results.csv, summary.md, plots/, "
                    "tb/, checkpoints/; a folder of the same sweep resumes, another is refused unless --overwrite")
     p.add_argument("--overwrite", action="store_true", help="replace the contents of a non-empty --out folder")
