@@ -331,10 +331,12 @@ def build_parser() -> argparse.ArgumentParser:
     mc.set_defaults(func=cmd_montecarlo)
 
     from .bench import add_bench_command
+    from .checkpoints.cli import add_checkpoint_command
     from .sweeps import add_ablate_command
 
     add_ablate_command(sub)
     add_bench_command(sub)
+    add_checkpoint_command(sub)
 
     train = sub.add_parser("train-observer", help="run a scenario and save its trained observers")
     _add_scenario(train)

@@ -8,6 +8,8 @@ See :mod:`aicbf_torch.checkpoints.format` for the file layout and ``checkpoints/
 shipped files.
 """
 
+from .describe import describe_checkpoint, format_description
+from .export import export_observer
 from .format import FORMAT_NAME, FORMAT_VERSION, SUPPORTED_VERSIONS, atomic_write, read_container, tensor_sha256
 from .observer import (
     CheckpointInfo,
@@ -32,6 +34,9 @@ __all__ = [
     "atomic_write",
     "default_checkpoint_name",
     "default_provenance",
+    "describe_checkpoint",
+    "export_observer",
+    "format_description",
     "git_commit",
     "law_to_dict",
     "load_into",
