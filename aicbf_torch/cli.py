@@ -45,7 +45,7 @@ def _parse_sets(items: list[str]) -> dict[str, object]:
 
 def _config(args: argparse.Namespace) -> ScenarioConfig:
     overrides = _parse_sets(args.set or [])
-    for flag in ("T", "dt", "seed", "mode", "batch", "record_every", "compile"):
+    for flag in ("T", "dt", "seed", "mode", "batch", "record_every", "compile", "device"):
         value = getattr(args, flag, None)
         if value is not None:
             overrides[flag] = value
@@ -73,6 +73,13 @@ def _add_common(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-tensorboard", action="store_true", help="skip the TensorBoard events")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_device(p)
+
+
+def _add_device(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", metavar="DEVICE",
+                   help="torch device of the run: cpu (the default), cuda, cuda:I or mps (the same as --set device=...)"
+                   "; a device this machine lacks is refused before the run")
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -182,6 +189,8 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     seeds = parse_seeds(args.seeds)
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     overrides = _parse_sets(args.set or [])
+    if args.device is not None:
+        overrides["device"] = args.device
     _montecarlo_preflight(args, seeds, modes, overrides)
     default = Path("runs") / "montecarlo" / args.family.replace("/", "_")
     out = output_path(default if args.out is None else args.out)
@@ -199,7 +208,8 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     rows = run_montecarlo(args.family, seeds, modes, out, T=args.T, overrides=overrides, workers=args.workers,
                           backend=args.backend, chunk_size=args.chunk, on_chunk=progress)
     command = (f"aicbf montecarlo {args.family} --seeds {args.seeds} --modes {args.modes} --T {args.T:g}"
-               + "".join(f" --set {item}" for item in args.set or []))
+               + "".join(f" --set {item}" for item in args.set or [])
+               + ("" if args.device is None else f" --device {args.device}"))
     doc = write_reports(rows, modes, out, args.family, command)
     if args.update is not None:
         from .claims import update_document
@@ -326,6 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--backend", choices=("local", "ray"), default="local")
     mc.add_argument("--chunk", type=int, help="scenarios per batched run (default: seeds / workers, at most 250)")
     mc.add_argument("--quiet", action="store_true", help="no progress lines")
+    _add_device(mc)
     mc.add_argument("--update", type=Path, help="rewrite this family's table between its markers in a markdown "
                     "file (<!-- montecarlo:FAMILY:start --> ... end -->)")
     mc.set_defaults(func=cmd_montecarlo)

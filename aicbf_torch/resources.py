@@ -94,8 +94,9 @@ def check_device(cfg: ScenarioConfig) -> None:
     device = torch.device(cfg.device)  # the name itself is checked by ScenarioConfig
     if device.type == "cuda":
         if not torch.cuda.is_available():
-            raise ConfigError(f"device {cfg.device!r}: this PyTorch build or machine has no CUDA "
-                              "(torch.cuda.is_available() is False); use --set device=cpu")
+            raise ConfigError(f"device {cfg.device!r}: CUDA is not available on this machine "
+                              "(torch.cuda.is_available() is False); use --device cpu (--set device=cpu, "
+                              "device='cpu' in Python)")
         count = torch.cuda.device_count()
         if device.index is not None and device.index >= count:
             raise ConfigError(f"device {cfg.device!r}: only {count} CUDA device(s) exist; use cuda:0 .. "
@@ -103,7 +104,8 @@ def check_device(cfg: ScenarioConfig) -> None:
     elif device.type == "mps":
         mps = getattr(torch.backends, "mps", None)
         if mps is None or not mps.is_available():
-            raise ConfigError(f"device {cfg.device!r}: MPS is not available here; use --set device=cpu")
+            raise ConfigError(f"device {cfg.device!r}: MPS is not available on this machine; use --device cpu "
+                              "(--set device=cpu, device='cpu' in Python)")
 
 
 def _count(value: int) -> str:
