@@ -1,8 +1,9 @@
-"""Build hook: the wheel ships the repository's checkpoints and sweep files as package data.
+"""Build hook: the wheel ships the repository's checkpoints, sweep files and benchmarks as package data.
 
 The files stay where the README and the notebooks name them (``checkpoints/*.safetensors``,
-``notebooks/sweeps/*.toml``); building copies them into ``aicbf_torch/data/checkpoints/`` and
-``aicbf_torch/data/sweeps/``, where :mod:`aicbf_torch.data` finds them through importlib.resources.
+``notebooks/sweeps/*.toml``, ``benchmarks/*.py``); building copies them into
+``aicbf_torch/data/checkpoints/``, ``sweeps/`` and ``benchmarks/``, where :mod:`aicbf_torch.data`
+finds them through importlib.resources.
 Everything else about the package is in pyproject.toml.
 """
 
@@ -15,7 +16,8 @@ from setuptools import setup
 from setuptools.command.build_py import build_py
 
 HERE = Path(__file__).resolve().parent
-SHIPPED = {"checkpoints": ("checkpoints", "*.safetensors"), "sweeps": ("notebooks/sweeps", "*.toml")}
+SHIPPED = {"checkpoints": ("checkpoints", "*.safetensors"), "sweeps": ("notebooks/sweeps", "*.toml"),
+           "benchmarks": ("benchmarks", "*.py")}
 """Folder in aicbf_torch/data -> (repository folder, file pattern)."""
 
 

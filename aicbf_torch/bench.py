@@ -150,10 +150,12 @@ def replay_bare_piqp(qps: list[tuple[np.ndarray, ...]], p: float, options: dict[
 
 def _load(name: str) -> Any:
     """``benchmarks/<name>.py`` loaded by path; ``ImportError`` when it or what it imports is missing."""
-    path = BENCHMARKS / f"{name}.py"
+    from .data import shipped_file
+
+    path = shipped_file("benchmarks", name) or BENCHMARKS / f"{name}.py"
     spec = importlib.util.spec_from_file_location(f"aicbf_benchmarks_{name}", path)
     if spec is None or spec.loader is None or not path.exists():
-        raise ImportError(f"{path} not found (the benchmarks folder ships with the repository, not the wheel)")
+        raise ImportError(f"{path} not found (the package was built without its benchmarks)")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up while it executes
     try:

@@ -43,6 +43,8 @@ def test_wheel_ships_checkpoints_sweeps_and_py_typed(wheel):
             assert zf.read(f"aicbf_torch/data/checkpoints/{src.name}") == src.read_bytes()
         for src in SWEEPS:
             assert zf.read(f"aicbf_torch/data/sweeps/{src.name}") == src.read_bytes()
+        for src in (ROOT / "benchmarks").glob("*.py"):
+            assert zf.read(f"aicbf_torch/data/benchmarks/{src.name}") == src.read_bytes()
 
 
 @pytest.mark.slow

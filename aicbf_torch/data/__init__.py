@@ -1,8 +1,9 @@
-"""The files shipped with the package: the trained observer checkpoints and the sweep files.
+"""The files shipped with the package: the trained observer checkpoints, the sweep files and the benchmarks.
 
-In the repository they live in ``checkpoints/*.safetensors`` and ``notebooks/sweeps/*.toml`` (the
-names the README and the notebooks use); building the wheel copies them into this package
-(``aicbf_torch/data/checkpoints/`` and ``aicbf_torch/data/sweeps/``, see ``setup.py``), where
+In the repository they live in ``checkpoints/*.safetensors``, ``notebooks/sweeps/*.toml`` (the names
+the README and the notebooks use) and ``benchmarks/*.py`` (the peers of ``aicbf bench``); building the
+wheel copies them into this package (``aicbf_torch/data/checkpoints/``, ``sweeps/``, ``benchmarks/``,
+see ``setup.py``), where
 :mod:`importlib.resources` finds them in an installed package. A source checkout (an editable install,
 or ``PYTHONPATH`` at the repository) reads the repository's folders instead.
 
@@ -27,6 +28,7 @@ from pathlib import Path
 KINDS: dict[str, tuple[str, str]] = {
     "checkpoints": ("checkpoints", ".safetensors"),
     "sweeps": ("notebooks/sweeps", ".toml"),
+    "benchmarks": ("benchmarks", ".py"),
 }
 """Kind -> (folder in the repository, file suffix)."""
 
