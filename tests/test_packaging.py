@@ -92,3 +92,16 @@ def test_ablate_dry_run_takes_a_shipped_sweep_by_name(tmp_path, monkeypatch, cap
     monkeypatch.chdir(tmp_path)
     assert main(["ablate", "quick", "--out", str(tmp_path / "out"), "--dry-run"]) == 0
     assert "valid runs" in capsys.readouterr().out
+
+
+def test_checkpoints_readme_example_runs_from_another_folder(tmp_path, monkeypatch):
+    import re
+
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "checkpoints" / "README.md").read_text(), re.S)
+    assert blocks
+    monkeypatch.chdir(tmp_path)  # checkpoints/paper.safetensors is the shipped copy here
+    scope: dict = {"__name__": "__checkpoints_readme__"}
+    for code in blocks:
+        exec(compile(code, "checkpoints/README.md", "exec"), scope)
+    assert scope["info"].provenance["scenario"] == "paper"
+    assert tuple(scope["bank"].zhat.shape) == (1, 4, 4)
