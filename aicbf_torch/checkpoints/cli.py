@@ -11,6 +11,16 @@ import json
 
 from ..exceptions import ConfigError
 
+USAGE = """\
+  aicbf checkpoint inspect PATH [--json]
+      what a checkpoint holds: architecture, law, scenario, tensor shapes and dtypes, the file's
+      SHA-256 and format version (read without unpickling anything)
+  aicbf checkpoint export PATH --format torch-export|onnx --out FILE
+      the trained observer's rates zhat_dot = rates(zhat (B, N, n), y (B, N, p)) as a torch.export
+      program (.pt2) or ONNX, usable without aicbf_torch
+
+PATH is a checkpoint file or a shipped checkpoint by name: paper, paper-full-output."""
+
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     """Print what the checkpoint holds (text, or JSON with ``--json``); nothing is unpickled."""
@@ -54,8 +64,8 @@ def add_checkpoint_command(subparsers: argparse._SubParsersAction) -> argparse.A
     from .export import FORMATS
 
     p = subparsers.add_parser("checkpoint", help="inspect an observer checkpoint, or export its observer",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="checkpoint_command", required=True)
+                              description=USAGE, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="checkpoint_command", metavar="{inspect,export}", required=True)
     inspect = sub.add_parser("inspect", help="print the architecture, law, scenario, tensors and checksum")
     inspect.add_argument("path", help="checkpoint file, or a shipped checkpoint: paper, paper-full-output")
     inspect.add_argument("--json", action="store_true", help="print JSON instead of text")
