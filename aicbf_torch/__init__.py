@@ -9,13 +9,14 @@ The main entry points::
 __version__ = "0.1.0"
 
 from .barriers import FunctionBarrier, make_barrier
-from .checkpoints import load_observer, save_observer, train_observer
+from .checkpoints import load_observer, save_observer
 from .control import ControllerConfig, SafetyController
 from .experiment import compare_modes, run_experiment
 from .laws import LawConfig, PaperLaw, StaticGradientLaw
 from .observers import ObserverBank, ObserverConfig
 from .scenarios import ScenarioConfig, get_scenario
 from .sim.closed_loop import build_simulation, simulate
+from .training import train_observer
 
 __all__ = [
     "ControllerConfig",

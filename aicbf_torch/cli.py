@@ -1,4 +1,5 @@
-"""The ``aicbf`` command line: list, config, run, compare, montecarlo, train-observer, claims, ablate, bench."""
+"""The ``aicbf`` command line: list, config, run, compare, montecarlo, train-observer, checkpoint, claims, ablate,
+bench."""
 
 from __future__ import annotations
 
@@ -125,7 +126,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                              overwrite=args.overwrite)
     bank = None
     if args.observer_checkpoint is not None:
-        from .checkpoints import warm_start_bank
+        from .training import warm_start_bank
 
         bank = warm_start_bank(cfg, args.observer_checkpoint)
     result = run_experiment(cfg, out, bank=bank, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
@@ -157,8 +158,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_train_observer(args: argparse.Namespace) -> int:
-    from .checkpoints import train_observer
     from .resources import check_resources
+    from .training import train_observer
 
     cfg = _config(args)
     check_resources(cfg)

@@ -206,8 +206,8 @@ def test_only_regular_files_are_read(tmp_path, make, kind):
 
 
 def test_warm_start_from_a_device_is_refused(tmp_path):
-    from aicbf_torch.checkpoints import warm_start_bank
     from aicbf_torch.scenarios import get_scenario
+    from aicbf_torch.training import warm_start_bank
 
     with pytest.raises(CheckpointError, match="/dev/zero.*not a regular file"):
         warm_start_bank(get_scenario("paper", T=0.05), "/dev/zero")

@@ -24,9 +24,6 @@ from aicbf_torch.checkpoints import (
     read_checkpoint_info,
     read_container,
     save_observer,
-    simulate_from_checkpoint,
-    train_observer,
-    warm_start_bank,
 )
 from aicbf_torch.checkpoints.format import metadata_digest
 from aicbf_torch.exceptions import CheckpointError
@@ -35,6 +32,7 @@ from aicbf_torch.observers import FULL_STATE_C, POSITIONS_C, ObserverConfig
 from aicbf_torch.observers.approximators import EnsembleMLP, LinearInW, StackedModule
 from aicbf_torch.observers.bank import ObserverBank
 from aicbf_torch.scenarios import get_scenario
+from aicbf_torch.training import simulate_from_checkpoint, train_observer, warm_start_bank
 
 ROOT = Path(__file__).resolve().parent.parent
 DT = 0.01

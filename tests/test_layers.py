@@ -14,6 +14,7 @@ FORBIDDEN = {
     "control": ("sim", "scenarios", "observers", "laws", "montecarlo", "sweeps"),
     "observers": ("laws", "sim", "control", "scenarios"),
     "barriers": ("sim", "control", "scenarios", "observers"),
+    "checkpoints": ("sim", "training", "experiment", "montecarlo", "sweeps"),
 }
 
 

@@ -4,6 +4,7 @@
 >>> save_observer(result.bank, "paper.safetensors", law_config=cfg.law)  # doctest: +SKIP
 >>> bank, info = load_observer("paper.safetensors")  # doctest: +SKIP
 
+Training observers and warm-starting runs from a checkpoint live in :mod:`aicbf_torch.training`.
 See :mod:`aicbf_torch.checkpoints.format` for the file layout and ``checkpoints/README.md`` for the
 shipped files.
 """
@@ -23,7 +24,6 @@ from .observer import (
     read_checkpoint_info,
     save_observer,
 )
-from .training import default_checkpoint_name, simulate_from_checkpoint, train_observer, warm_start_bank
 
 __all__ = [
     "FORMAT_NAME",
@@ -32,7 +32,6 @@ __all__ = [
     "CheckpointInfo",
     "architecture_mismatches",
     "atomic_write",
-    "default_checkpoint_name",
     "default_provenance",
     "describe_checkpoint",
     "export_observer",
@@ -45,8 +44,5 @@ __all__ = [
     "read_checkpoint_info",
     "read_container",
     "save_observer",
-    "simulate_from_checkpoint",
     "tensor_sha256",
-    "train_observer",
-    "warm_start_bank",
 ]

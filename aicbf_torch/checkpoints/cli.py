@@ -66,7 +66,11 @@ def add_checkpoint_command(subparsers: argparse._SubParsersAction) -> argparse.A
     p = subparsers.add_parser("checkpoint", help="inspect an observer checkpoint, or export its observer",
                               description=USAGE, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="checkpoint_command", metavar="{inspect,export}", required=True)
-    inspect = sub.add_parser("inspect", help="print the architecture, law, scenario, tensors and checksum")
+    inspect = sub.add_parser(
+        "inspect", help="print the architecture, law, scenario, tensors and checksum",
+        description="Print what an observer checkpoint holds: the network and its settings, the batch and agent "
+                    "shapes, the learning law, the scenario it was trained on, every tensor's name, shape and dtype, "
+                    "the file's SHA-256 and the format version. Nothing is unpickled; --json prints the same as JSON.")
     inspect.add_argument("path", help="checkpoint file, or a shipped checkpoint: paper, paper-full-output")
     inspect.add_argument("--json", action="store_true", help="print JSON instead of text")
     inspect.set_defaults(func=cmd_inspect)

@@ -514,13 +514,17 @@ def load_sweep(path: str | Path, base_overrides: Mapping[str, Any] | None = None
                report_all: bool = False) -> Sweep:
     """Read and validate the sweep file ``path`` (see the module docstring for the format).
 
-    ``base_overrides``: dotted settings applied on top of ``[base]``, e.g. ``{"T": 1.0}``;
+    ``path`` may also name a shipped sweep (``quick``, ``notebooks/sweeps/quick.toml``) from any folder
+    (:func:`aicbf_torch.data.resolve`). ``base_overrides``: dotted settings applied on top of ``[base]``,
+    e.g. ``{"T": 1.0}``;
     ``report_all``: see :func:`parse_sweep`.
 
     Raises:
         SweepError: the file is missing, not UTF-8, not TOML, or holds a bad key or value (named).
     """
-    path = Path(path)
+    from ..data import resolve
+
+    path = Path(resolve("sweeps", path))
     if tomllib is None:
         raise SweepError("reading sweep files needs Python >= 3.11 (tomllib); or pass the parsed dict to parse_sweep")
     try:

@@ -1,4 +1,5 @@
-"""Train observers by running a scenario, save them, and warm-start later runs from the file."""
+"""Train observers by running a scenario, save them as a checkpoint (:mod:`aicbf_torch.checkpoints`), and
+warm-start later runs from the file."""
 
 from __future__ import annotations
 
@@ -9,13 +10,13 @@ from typing import Any
 
 from torch import nn
 
-from ..exceptions import ConfigError
-from ..observers.bank import ObserverBank
-from .observer import law_to_dict, load_into, save_observer
+from .checkpoints.observer import law_to_dict, load_into, save_observer
+from .exceptions import ConfigError
+from .observers.bank import ObserverBank
 
 
 def _scenario(config: Any, overrides: dict[str, Any] | None):
-    from ..scenarios import ScenarioConfig, get_scenario
+    from .scenarios import ScenarioConfig, get_scenario
 
     if isinstance(config, str):
         return get_scenario(config, **(overrides or {}))
@@ -48,7 +49,7 @@ def train_observer(
     Returns:
         The run's summary (scenario 0, or the selected one) with the ``checkpoint`` path added.
     """
-    from ..sim.closed_loop import simulate
+    from .sim.closed_loop import simulate
 
     cfg = _scenario(config, overrides)
     if scenario is not None and (int(scenario) != scenario or not 0 <= scenario < cfg.batch):
@@ -109,7 +110,7 @@ def simulate_from_checkpoint(
     progress: bool = False,
 ):
     """Run scenario ``config`` warm-started from ``checkpoint_path``; returns the ``SimulationResult``."""
-    from ..sim.closed_loop import simulate
+    from .sim.closed_loop import simulate
 
     cfg = _scenario(config, overrides)
     bank = warm_start_bank(cfg, checkpoint_path, module=module)
