@@ -62,16 +62,32 @@ class Claim:
     measure: Callable[[dict[str, SimulationResult]], tuple[dict, bool, str]]
 
 
-def run_all(names: tuple[str, ...] | None = None, T: float | None = None) -> dict[str, SimulationResult]:
-    """Run the claims' scenarios (all of :data:`RUNS` unless ``names``)."""
+def run_all(names: tuple[str, ...] | None = None, T: float | None = None,
+            progress: bool = False) -> dict[str, SimulationResult]:
+    """Run the claims' scenarios (all of :data:`RUNS` unless ``names``); ``progress`` shows a bar on stderr
+    naming the run under way (scenario and settings) and the runs done."""
     results = {}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for key in names or tuple(RUNS):
-            scenario, overrides = RUNS[key]
-            if T is not None:
-                overrides = {**overrides, "T": T}
-            results[key] = simulate(get_scenario(scenario, **overrides))
+    keys = names or tuple(RUNS)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(keys), desc="claims", unit="run", dynamic_ncols=True)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for key in keys:
+                scenario, overrides = RUNS[key]
+                if bar is not None:
+                    bar.set_postfix_str(scenario + "".join(f" {a}={b}" for a, b in overrides.items()))
+                if T is not None:
+                    overrides = {**overrides, "T": T}
+                results[key] = simulate(get_scenario(scenario, **overrides))
+                if bar is not None:
+                    bar.update()
+    finally:
+        if bar is not None:
+            bar.close()
     return results
 
 
@@ -285,10 +301,18 @@ def _cell(text: str) -> str:
     return text.replace("|", "\\|")
 
 
+def _shown(key: str, value: object) -> object:
+    """A measured value as the table shows it: the 0-based agent indices of ``collisions*`` as UAV-k."""
+    if key.startswith("collisions") and isinstance(value, list):
+        return "[" + ", ".join(f"UAV-{i + 1}" for i in value) + "]"
+    return value
+
+
 def markdown_table(rows: list[dict]) -> str:
+    """The claims table; external agents named UAV-1 ... UAV-N (``values`` in the rows keep 0-based indices)."""
     lines = ["| fig | claim | run | measured | verdict |", "|---|---|---|---|---|"]
     for row in rows:
-        measured = "; ".join(f"{k} = {v}" for k, v in row["values"].items())
+        measured = "; ".join(f"{k} = {_shown(k, v)}" for k, v in row["values"].items())
         verdict = "reproduced" if row["reproduced"] else f"**not reproduced**: {row['reason']}"
         cells = (row["fig"], row["claim"], "<br>".join(row["scenarios"]), measured, verdict)
         lines.append("| " + " | ".join(_cell(c) for c in cells) + " |")

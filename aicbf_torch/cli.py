@@ -72,7 +72,9 @@ def _add_common(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace the contents of a non-empty output folder")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-tensorboard", action="store_true", help="skip the TensorBoard events")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--tb-flush-every", type=int, metavar="K", help="write and flush the TensorBoard events every K "
+                   "control steps while the run goes on (default 100: 1 s of simulated time at dt = 0.01)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or stage lines")
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -96,16 +98,55 @@ def _print_compile(cfg: ScenarioConfig) -> None:
         print(f"torch.compile failed on {name}, which ran eagerly: {why}")
 
 
+def _names(summary: dict) -> list[str]:
+    """The external agents a scenario collided with, as UAV-k (``collisions`` holds their 0-based indices)."""
+    names = summary.get("collided_with")
+    return list(names) if names is not None else [f"UAV-{i + 1}" for i in summary.get("collisions", [])]
+
+
 def _print_summary(summary: dict) -> None:
-    keys = ("scenario", "mode", "goal_error", "reached_goal", "min_true_distance", "collisions", "min_true_h",
+    keys = ("scenario", "mode", "goal_error", "reached_goal", "min_true_distance", "collided_with", "min_true_h",
             "min_est_h", "margin_validity", "qp_failures", "cbf_relaxed_steps", "wall_time_s")
-    print(json.dumps({k: summary[k] for k in keys}, indent=2))
+    shown = {k: summary[k] for k in keys if k in summary}
+    shown["collided_with"] = _names(summary)
+    print(json.dumps(shown, indent=2))
+
+
+def batch_table(summaries: list[dict]) -> str:
+    """One row per scenario of a batch (``batch_index``, seed, goal error, collisions as UAV-k, ...)."""
+    header = ("scenario", "seed", "goal error [m]", "reached", "min distance [m]", "collided with", "min true h",
+              "QP failures", "relaxed steps")
+    rows = [(str(s.get("batch_index", b)), str(s.get("seed")), f"{s['goal_error']:.3f}",
+             "yes" if s["reached_goal"] else "no", f"{s['min_true_distance']:.3f}", ", ".join(_names(s)) or "none",
+             f"{s['min_true_h']:.3f}", str(s["qp_failures"]), str(s["cbf_relaxed_steps"]))
+            for b, s in enumerate(summaries)]
+    widths = [max(len(h), *(len(r[j]) for r in rows)) for j, h in enumerate(header)]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True))]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+    collided = sum(1 for s in summaries if _names(s))
+    reached = sum(1 for s in summaries if s["reached_goal"])
+    lines.append(f"{len(summaries)} scenarios: {collided} with a collision, {reached} reached the goal")
+    return "\n".join(lines)
+
+
+def _stage_printer(args: argparse.Namespace):
+    """Stage lines (simulate, figures, events with their times) on stderr, none with --quiet."""
+    if args.quiet:
+        return None
+    return lambda line: print(line, file=sys.stderr, flush=True)
+
+
+def _check_flush(args: argparse.Namespace) -> None:
+    every = args.tb_flush_every
+    if every is not None and every < 1:
+        raise ConfigError(f"--tb-flush-every must be a positive number of control steps, got {every}; e.g. 100")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     from .experiment import run_experiment
     from .resources import check_resources
 
+    _check_flush(args)
     cfg = _config(args)
     check_resources(cfg)
     out = prepare_output_dir(_default_out(args.scenario, cfg.mode) if args.out is None else args.out,
@@ -116,8 +157,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         bank = warm_start_bank(cfg, args.observer_checkpoint)
     result = run_experiment(cfg, out, bank=bank, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
-                            progress=not args.quiet)
-    _print_summary(result.summary)
+                            progress=not args.quiet, flush_every=args.tb_flush_every, report=_stage_printer(args))
+    summaries = getattr(result, "summaries", None) or [result.summary]
+    if len(summaries) > 1:
+        print(batch_table(summaries))
+    else:
+        _print_summary(result.summary)
     _print_compile(cfg)
     print(f"wrote {out}/summary.json" + ("" if args.no_figures else ", figures") +
           ("" if args.no_tensorboard else f", TensorBoard events in {out}/tb"))
@@ -128,17 +173,18 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from .experiment import compare_modes
     from .resources import check_resources
 
+    _check_flush(args)
     cfg = _config(args)
     check_resources(cfg)
     out = prepare_output_dir(_default_out(args.scenario, "compare") if args.out is None else args.out,
                              overwrite=args.overwrite)
     results = compare_modes(cfg, out, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
-                            progress=not args.quiet)
+                            progress=not args.quiet, flush_every=args.tb_flush_every, report=_stage_printer(args))
     _print_compile(cfg)
     for mode, result in results.items():
         s = result.summary
-        print(f"{mode:6s} collisions={s['collisions']} min_true_distance={s['min_true_distance']:.3f} "
-              f"goal_error={s['goal_error']:.3f}")
+        print(f"{mode:6s} collided with: {', '.join(_names(s)) or 'none'}; min_true_distance="
+              f"{s['min_true_distance']:.3f} m, goal_error={s['goal_error']:.3f} m")
     print(f"wrote {out}/comparison.json" + ("" if args.no_figures else f" and {out}/fig11_comparison.png"))
     return 0
 
@@ -165,7 +211,7 @@ def cmd_claims(args: argparse.Namespace) -> int:
         check_document(args.update)
     if args.json is not None:
         check_output_file(args.json, "--json")
-    rows = evaluate(run_all())
+    rows = evaluate(run_all(progress=not args.quiet))
     table = markdown_table(rows)
     print(table)
     if args.update is not None:
@@ -310,6 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     claims.add_argument("--update", type=Path, help="rewrite the claims table of this markdown file (between "
                         "<!-- claims:start --> and <!-- claims:end -->)")
     claims.add_argument("--json", help="also write the rows as JSON")
+    claims.add_argument("--quiet", action="store_true", help="no progress bar")
     claims.set_defaults(func=cmd_claims)
 
     mc = sub.add_parser("montecarlo", help="seeded scenarios of a family in every mode, against the oracle")

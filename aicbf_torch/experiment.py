@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -13,7 +14,15 @@ from .barriers.base import Barrier
 from .jsonsafe import dumps
 from .observers.bank import ObserverBank
 from .scenarios.config import ScenarioConfig
-from .sim.closed_loop import SimulationResult, simulate
+from .sim.closed_loop import SimulationResult, build_simulation, run_simulation
+
+MAX_EVENT_SCENARIOS = 16
+"""A batch writes TensorBoard events for its first this many scenarios (``tb/scenario_<b>``); every scenario's
+summary is in ``summary.json`` either way."""
+AGENT_INDEX_NOTE = "0-based; UAV-k is index k-1"
+"""The ``agent_index`` note of ``summary.json``: how its lists and keys of external agents (``collisions``,
+``first_collision_time``, ``*_per_agent``; the same in ``comparison.json``, ``claims.json`` and the result rows)
+number the agents a person reads as UAV-k."""
 
 COMPARE_MODES = ("none", "cbf", "aicbf", "raicbf", "oracle")
 """The modes :func:`compare_modes` runs by default: the paper's three of Fig. 11, the robust AI-CBF and the oracle."""
@@ -26,11 +35,15 @@ def write_json(path: str | Path, data: object) -> Path:
     return atomic_write_bytes(path, text.encode())
 
 
-def summary_document(result: SimulationResult) -> dict:
-    """The ``summary.json`` content: scenario 0's summary, every scenario's under ``batch`` when B > 1."""
+def summary_document(result: SimulationResult, timing_s: dict[str, float] | None = None) -> dict:
+    """The ``summary.json`` content: scenario 0's summary, every scenario's under ``batch`` when B > 1, the
+    ``agent_index`` note (:data:`AGENT_INDEX_NOTE`) and, with ``timing_s``, the compute time of each stage [s]."""
     doc = dict(result.summary)
     if len(result.summaries) > 1:
         doc["batch"] = result.summaries
+    doc["agent_index"] = AGENT_INDEX_NOTE
+    if timing_s is not None:
+        doc["timing_s"] = dict(timing_s)
     doc["config"] = result.config.to_dict()
     return doc
 
@@ -60,6 +73,13 @@ def captions_from_summary(summary: dict) -> dict[str, str]:
     }
 
 
+def event_dirs(out_dir: str | Path, batch: int) -> list[Path]:
+    """Where :func:`run_experiment` writes TensorBoard events: ``tb`` for one scenario, ``tb/scenario_<b>`` for
+    the first :data:`MAX_EVENT_SCENARIOS` scenarios of a batch (``b`` the summary's ``batch_index``)."""
+    tb = Path(out_dir) / "tb"
+    return [tb] if batch == 1 else [tb / f"scenario_{b}" for b in range(min(batch, MAX_EVENT_SCENARIOS))]
+
+
 def run_experiment(
     config: ScenarioConfig,
     out_dir: str | Path | None = None,
@@ -70,23 +90,58 @@ def run_experiment(
     figures: bool = True,
     tensorboard: bool = True,
     progress: bool = False,
+    flush_every: int | None = None,
+    report: Callable[[str], None] | None = None,
 ) -> SimulationResult:
-    """Run ``config``; with ``out_dir``, write ``summary.json``, PNG figures and ``tb/`` events there."""
-    result = simulate(config, network=network, barrier=barrier, bank=bank, progress=progress)
+    """Run ``config``; with ``out_dir``, write ``summary.json``, PNG figures and ``tb/`` events there.
+
+    The events are written while the run goes on, flushed every ``flush_every`` control steps (default
+    :data:`aicbf_torch.logging.tensorboard.FLUSH_EVERY`), so TensorBoard shows a long run as it progresses; a
+    batch logs its first :data:`MAX_EVENT_SCENARIOS` scenarios (:func:`event_dirs`). ``report`` receives one
+    line per stage (simulate, figures, events) with its compute time; ``summary.json`` keeps them under
+    ``timing_s``.
+    """
+    say = report or (lambda line: None)
+    sim = build_simulation(config, network=network, barrier=barrier, bank=bank)
+    live = None
+    if out_dir is not None and tensorboard:
+        from .logging.tensorboard import FLUSH_EVERY, LiveEvents
+
+        flush_every = FLUSH_EVERY if flush_every is None else flush_every
+        live = LiveEvents(event_dirs(out_dir, config.batch), sim.x_goal, sim.local.position_indices, flush_every)
+    what = f"{config.name} [{config.mode}]" + (f", {config.batch} scenarios" if config.batch > 1 else "")
+    say(f"simulating {what}: {config.T:g} s of simulated time, {config.steps} steps"
+        + (f"; events stream to {Path(out_dir) / 'tb'} every {live.flush_every} steps" if live else ""))
+    started = time.perf_counter()
+    try:
+        result = run_simulation(sim, progress=progress, on_samples=live,
+                                samples_every=live.flush_every if live else config.steps + 1)
+    except BaseException:
+        if live is not None:
+            live.close()
+        raise
+    timing = {"simulate": time.perf_counter() - started}
+    say(f"simulated in {timing['simulate']:.2f} s")
     if out_dir is None:
         return result
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    if len(result.summaries) > 1:
+        result.record.meta.setdefault("seeds", [s["seed"] for s in result.summaries])
     paths = {}
     if figures:
+        started = time.perf_counter()
         from .logging.figures import save_figures
 
         paths = save_figures(result.record, out, captions=captions_from_summary(result.summary))
-    if tensorboard:
-        from .logging.tensorboard import write_tensorboard
-
-        write_tensorboard(result.record, out / "tb", figures=paths)
-    write_json(out / "summary.json", summary_document(result))
+        timing["figures"] = time.perf_counter() - started
+        say(f"figures: {len(paths)} PNG in {timing['figures']:.2f} s")
+    if live is not None:
+        started = time.perf_counter()
+        live.finish(result.record, figures=paths)
+        timing["events"] = time.perf_counter() - started
+        say(f"events: finished {len(live.logs)} TensorBoard run(s) in {timing['events']:.2f} s")
+    write_json(out / "summary.json", summary_document(result, timing))
     return result
 
 
@@ -98,13 +153,19 @@ def compare_modes(
     figures: bool = True,
     tensorboard: bool = True,
     progress: bool = False,
+    flush_every: int | None = None,
+    report: Callable[[str], None] | None = None,
 ) -> dict[str, SimulationResult]:
-    """Run ``config`` in each mode (the paper's Fig. 11, plus ``raicbf`` and the ``oracle``) and draw the comparison."""
+    """Run ``config`` in each mode (the paper's Fig. 11, plus ``raicbf`` and the ``oracle``) and draw the comparison.
+
+    Each mode's outputs go to ``out_dir/<mode>`` (see :func:`run_experiment`); ``comparison.json`` holds the
+    summaries by mode (numbered as ``summary.json``)."""
     results = {}
     for mode in modes:
         sub = None if out_dir is None else Path(out_dir) / mode
         results[mode] = run_experiment(
-            config.replace(mode=mode), sub, figures=figures, tensorboard=tensorboard, progress=progress
+            config.replace(mode=mode), sub, figures=figures, tensorboard=tensorboard, progress=progress,
+            flush_every=flush_every, report=report,
         )
     if out_dir is not None:
         out = Path(out_dir)

@@ -12,6 +12,7 @@ import pytest
 import torch
 from matplotlib.figure import Figure
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tensorboard.plugins.hparams import plugin_data_pb2
 
 from aicbf_torch.exceptions import ConfigError, ShapeError
 from aicbf_torch.logging import (
@@ -113,8 +114,8 @@ def batched_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[SimulationRec
     return record, paths
 
 
-def check_figure_files(paths: dict[str, Path], out_dir: Path) -> None:
-    assert tuple(paths) == FIGURE_NAMES
+def check_figure_files(paths: dict[str, Path], out_dir: Path, batch: bool = False) -> None:
+    assert tuple(paths) == FIGURE_NAMES + (("fig5_trajectories_batch", "fig_distances_batch") if batch else ())
     for name, path in paths.items():
         assert path == out_dir / f"{name}.png"
         assert_png(path)
@@ -123,7 +124,7 @@ def check_figure_files(paths: dict[str, Path], out_dir: Path) -> None:
 
 def test_save_figures_batched(batched_run: tuple[SimulationRecord, dict[str, Path]]) -> None:
     _, paths = batched_run
-    check_figure_files(paths, paths[FIGURE_NAMES[0]].parent)
+    check_figure_files(paths, paths[FIGURE_NAMES[0]].parent, batch=True)
 
 
 def test_save_figures_single_and_unknown_caption(tmp_path: Path) -> None:
@@ -204,9 +205,14 @@ def test_tensorboard_round_trip(tmp_path: Path, batched_run: tuple[SimulationRec
         expected
     )
     K = record.t.shape[0]
+    steps = [round(1000 * t) for t in record.t.tolist()]  # simulated milliseconds
+    assert len(set(steps)) == K
     for tag in expected:
         events = acc.Scalars(tag)
-        assert [e.step for e in events] == list(range(K))
+        assert [e.step for e in events] == steps
+    delta = acc.Scalars("delta")
+    relative = [e.wall_time - delta[0].wall_time for e in delta]  # TensorBoard's Relative axis: simulated seconds
+    assert relative == pytest.approx((record.t - record.t[0]).tolist(), abs=1e-3)
 
     def value(tag: str, k: int) -> float:
         return acc.Scalars(tag)[k].value
@@ -214,21 +220,21 @@ def test_tensorboard_round_trip(tmp_path: Path, batched_run: tuple[SimulationRec
     for k in (0, 57, K - 1):
         assert value("delta", k) == pytest.approx(float(record.delta[k, b]), rel=1e-5, abs=1e-5)
         err = float(torch.linalg.vector_norm(record.z[k, b, 0] - record.zhat[k, b, 0]))
-        assert value("estimation_error/agent_1", k) == pytest.approx(err, rel=1e-5, abs=1e-5)
+        assert value("estimation_error/UAV-1", k) == pytest.approx(err, rel=1e-5, abs=1e-5)
         err_pos = float(torch.linalg.vector_norm(record.z[k, b, 2, :2] - record.zhat[k, b, 2, :2]))
-        assert value("estimation_error_position/agent_3", k) == pytest.approx(err_pos, rel=1e-5, abs=1e-5)
-        assert value("barrier_true/agent_2", k) == pytest.approx(float(record.h_true[k, b, 1]), rel=1e-5, abs=1e-5)
-        assert value("barrier_est/agent_4", k) == pytest.approx(float(record.h_est[k, b, 3]), rel=1e-5, abs=1e-5)
-        assert value("distance/agent_1", k) == pytest.approx(float(record.distance[k, b, 0]), rel=1e-5, abs=1e-5)
+        assert value("estimation_error_position/UAV-3", k) == pytest.approx(err_pos, rel=1e-5, abs=1e-5)
+        assert value("barrier_true/UAV-2", k) == pytest.approx(float(record.h_true[k, b, 1]), rel=1e-5, abs=1e-5)
+        assert value("barrier_est/UAV-4", k) == pytest.approx(float(record.h_est[k, b, 3]), rel=1e-5, abs=1e-5)
+        assert value("distance/UAV-1", k) == pytest.approx(float(record.distance[k, b, 0]), rel=1e-5, abs=1e-5)
         assert value("u/2", k) == pytest.approx(float(record.u[k, b, 1]), rel=1e-5, abs=1e-5)
         ex = float(record.x[k, b, 0] - record.x_goal[b, 0])
         assert value("tracking_error/x", k) == pytest.approx(ex, rel=1e-5, abs=1e-5)
         assert value("qp_status", k) == float(record.qp_status[k, b])
 
-    assert {f"weights/agent_{i}" for i in range(1, 5)} <= set(tags["histograms"])
-    hist = acc.Histograms("weights/agent_2")
+    assert {f"weights/UAV-{i}" for i in range(1, 5)} <= set(tags["histograms"])
+    hist = acc.Histograms("weights/UAV-2")
     assert len(hist) == record.weight_t.shape[0]
-    assert hist[-1].step == K - 1
+    assert hist[-1].step == round(1000 * float(record.weight_t[-1]))
     assert hist[-1].histogram_value.num == record.weights.shape[-1]
 
     assert {f"figures/{name}" for name in FIGURE_NAMES} <= set(tags["images"])
@@ -237,6 +243,10 @@ def test_tensorboard_round_trip(tmp_path: Path, batched_run: tuple[SimulationRec
 
     hparam_tags = acc.PluginTagToContent("hparams")
     assert {"_hparams_/experiment", "_hparams_/session_start_info"} <= set(hparam_tags)
+    start = plugin_data_pb2.HParamsPluginData.FromString(hparam_tags["_hparams_/session_start_info"])
+    hp = start.session_start_info.hparams
+    assert hp["seed"].string_value == "3" and hp["full_output"].string_value == "true"  # not 3.000 and 1.000
+    assert hp["alpha"].number_value == pytest.approx(1e-4) and hp["mode"].string_value == "aicbf"
     assert acc.Scalars("summary/collisions")[0].value == 1.0
 
 
@@ -261,3 +271,47 @@ def test_tensorboard_is_fast(tmp_path: Path) -> None:
         warnings.simplefilter("error")
         write_tensorboard(record, tmp_path / "tb")
     assert time.perf_counter() - start < 3.0
+
+
+def test_batch_figures_facet_every_scenario() -> None:
+    from aicbf_torch.logging import fig5_trajectories_batch, fig_distances_batch
+
+    record = make_record(B=3, N=2, crossing=(1,))
+    record.meta["seeds"] = [5, 6, 7]
+    fig = fig5_trajectories_batch(record)
+    titles = [ax.get_title() for ax in fig.axes if ax.get_visible()]
+    assert len(titles) == 3
+    assert titles[0].startswith("scenario 0, seed 5: collides with UAV-2")
+    fig = fig_distances_batch(record)
+    (ax,) = fig.axes
+    assert len([line for line in ax.get_lines() if line.get_label().startswith("scenario")]) == 3
+    assert ax.get_title() == "3 of 3 scenarios collide: 0, 1, 2"
+    assert ax.get_ylabel().endswith("[m]")
+
+
+def test_live_events_are_on_disk_before_the_run_ends(tmp_path: Path) -> None:
+    from aicbf_torch.logging import LiveEvents
+
+    record = make_record(K=50, B=2, N=2)
+    live = LiveEvents([tmp_path / "a", tmp_path / "b"], record.x_goal, record.position_indices, flush_every=10)
+    fields = ("x", "z", "zhat", "weight_norm", "h_true", "h_est", "margin", "distance", "delta", "u", "u_nom",
+              "qp_status")
+    samples = {name: list(getattr(record, name)[:20].unbind(0)) for name in fields}
+    live(record.t[:20].tolist(), samples)  # the closed loop's call after 20 of 50 samples
+    acc = _accumulator(tmp_path / "b")
+    delta = acc.Scalars("delta")
+    assert len(delta) == 20
+    assert delta[7].value == pytest.approx(float(record.delta[7, 1]), rel=1e-5, abs=1e-6)
+    assert acc.Scalars("distance/UAV-2")[3].step == round(1000 * float(record.t[3]))
+    live.finish(record)
+    acc = _accumulator(tmp_path / "b")
+    assert len(acc.Scalars("delta")) == 50  # the rest once, nothing twice
+    assert "weights/UAV-1" in acc.Tags()["histograms"]
+
+
+def test_live_events_refuse_a_bad_interval(tmp_path: Path) -> None:
+    from aicbf_torch.logging import LiveEvents
+
+    record = make_record(K=5)
+    with pytest.raises(ConfigError, match="positive number of steps"):
+        LiveEvents([tmp_path], record.x_goal, record.position_indices, flush_every=0)

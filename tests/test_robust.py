@@ -138,4 +138,4 @@ def test_bounds_and_robust_terms_reach_figures_and_tensorboard(tmp_path):
     tags = set(acc.Tags()["scalars"])
     for group in ("bound_velocity", "error_velocity", "bound_acceleration", "error_acceleration",
                   "row_worst_case_term"):
-        assert f"robust/{group}/agent_1" in tags, group
+        assert f"robust/{group}/UAV-1" in tags, group

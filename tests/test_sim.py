@@ -31,11 +31,11 @@ def test_cli_run_writes_summary_figures_and_tensorboard(tmp_path):
     acc = EventAccumulator(str(out / "tb"), size_guidance={"scalars": 0, "images": 0, "histograms": 0})
     acc.Reload()
     tags = acc.Tags()
-    for tag in ("delta", "distance/agent_1", "estimation_error/agent_4", "barrier_true/agent_2", "weight_norm/agent_1"):
+    for tag in ("delta", "distance/UAV-1", "estimation_error/UAV-4", "barrier_true/UAV-2", "weight_norm/UAV-1"):
         assert tag in tags["scalars"], tag
-    assert "weights/agent_1" in tags["histograms"]
+    assert "weights/UAV-1" in tags["histograms"]
     assert "figures/fig9_barriers" in tags["images"]
-    distances = [min(e.value for e in acc.Scalars(f"distance/agent_{i + 1}")) for i in range(4)]
+    distances = [min(e.value for e in acc.Scalars(f"distance/UAV-{i + 1}")) for i in range(4)]
     assert min(distances) == pytest.approx(summary["min_true_distance"], rel=1e-6)
     assert len(acc.Scalars("delta")) == 101
     assert max(e.value for e in acc.Scalars("delta")) == pytest.approx(summary["max_delta"], rel=1e-5, abs=1e-6)

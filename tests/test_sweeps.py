@@ -171,7 +171,7 @@ def test_inline_sweep_writes_reports_hparams_checkpoints_and_resumes(tmp_path):
         start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"])
         hp = start.session_start_info.hparams
         assert hp["activation"].string_value == row["params"]["activation"]
-        assert hp["seed"].number_value == 0 and hp["scenario"].string_value == "paper"
+        assert hp["seed"].string_value == "0" and hp["scenario"].string_value == "paper"  # an integer reads 0
         experiment = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/experiment"]).experiment
         assert "summary/est_error_rms" in {m.name.tag for m in experiment.metric_infos}
         assert "summary/goal_error" in ea.Tags()["scalars"]

@@ -15,6 +15,7 @@ from .figures import (
     collided_agents,
     fig4_snapshots,
     fig5_trajectories,
+    fig5_trajectories_batch,
     fig6a_estimates,
     fig7_weights,
     fig8_tracking,
@@ -22,17 +23,20 @@ from .figures import (
     fig10_delta,
     fig11_comparison,
     fig_distances,
+    fig_distances_batch,
     safety_radius,
     save_comparison,
     save_figure,
     save_figures,
 )
-from .tensorboard import scalar_tags, write_tensorboard
+from .tensorboard import FLUSH_EVERY, LiveEvents, scalar_tags, time_step, write_tensorboard
 
 __all__ = [
     "COMPARISON_NAME",
     "DPI",
+    "FLUSH_EVERY",
     "FIGURE_NAMES",
+    "LiveEvents",
     "SNAPSHOT_TIMES",
     "agent_names",
     "collided_agents",
@@ -43,12 +47,15 @@ __all__ = [
     "fig8_tracking",
     "fig9_barriers",
     "fig10_delta",
+    "fig5_trajectories_batch",
     "fig11_comparison",
     "fig_distances",
+    "fig_distances_batch",
     "safety_radius",
     "save_comparison",
     "save_figure",
     "save_figures",
     "scalar_tags",
+    "time_step",
     "write_tensorboard",
 ]

@@ -20,6 +20,16 @@ written by :func:`save_figures` as ``<name>.png``:
 ``fig_bounds``         robust modes only: the error bounds beside the true errors
 =====================  ==============================================================
 
+A run of ``B > 1`` scenarios (``aicbf run --batch B``) adds two figures of the whole batch, written by
+:func:`save_figures` as well:
+
+===========================  ========================================================
+``fig5_trajectories_batch``  one trajectory panel per scenario (the first
+                             :data:`MAX_FACETS`), collisions named in the panel title
+``fig_distances_batch``      every scenario's smallest true distance to any external
+                             UAV over time, overlaid, against the safety radius
+===========================  ========================================================
+
 The three-mode comparison of Fig. 11 is :func:`fig11_comparison`, written by
 :func:`save_comparison` as ``fig11_comparison.png``.
 
@@ -61,7 +71,9 @@ __all__ = [
     "fig9_barriers",
     "fig10_delta",
     "fig11_comparison",
+    "fig5_trajectories_batch",
     "fig_distances",
+    "fig_distances_batch",
     "safety_radius",
     "save_comparison",
     "save_figure",
@@ -69,6 +81,8 @@ __all__ = [
 ]
 
 DPI = 110
+MAX_FACETS = 16
+"""At most this many scenarios get a panel of their own in :func:`fig5_trajectories_batch`."""
 SNAPSHOT_TIMES: tuple[float, ...] = (0.0, 3.0, 7.0, 10.0)
 COMPARISON_NAME = "fig11_comparison"
 LOCAL_COLOR = "tab:red"
@@ -443,6 +457,79 @@ def fig_distances(record: SimulationRecord, scenario: int = 0, caption: str | No
                            "distance [m]", caption, extra)
 
 
+def _scenario_label(record: SimulationRecord, b: int) -> str:
+    seeds = (record.meta or {}).get("seeds")
+    seed = f", seed {seeds[b]}" if isinstance(seeds, Sequence) and len(seeds) == record.batch else ""
+    return f"scenario {b}{seed}"
+
+
+def fig5_trajectories_batch(record: SimulationRecord, caption: str | None = None) -> Figure:
+    """Fig. 5 for every scenario of the batch: one trajectory panel per scenario (the first :data:`MAX_FACETS`),
+    the panel title naming the scenario (``batch_index``) and the UAVs it collides with on the true states."""
+    _check_record(record, 0)
+    shown = min(record.batch, MAX_FACETS)
+    cols = min(4, shown)
+    rows = math.ceil(shown / cols)
+    fig = _new_figure((3.4 * cols, 3.2 * rows + 0.6))
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    names = agent_names(record)
+    for b, ax in enumerate(axes[:shown]):
+        local, external, goal = _positions(record, b)
+        ax.plot(local[:, 0], local[:, 1], color=LOCAL_COLOR, lw=1.6, label="local UAV")
+        ax.plot(local[0, 0], local[0, 1], "^", color=LOCAL_COLOR, markersize=6)
+        for i, name in enumerate(names):
+            ax.plot(external[:, i, 0], external[:, i, 1], color=_agent_color(i), lw=1.0, label=name)
+            ax.plot(external[0, i, 0], external[0, i, 1], "^", color=_agent_color(i), markersize=5)
+        _mark_destination(ax, goal)
+        hit = [names[i] for i in collided_agents(record, b)]
+        ax.set_title(f"{_scenario_label(record, b)}: " + (f"collides with {', '.join(hit)}" if hit else
+                                                          "no collision"), fontsize=8)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.grid(alpha=0.3)
+    for ax in axes[shown:]:
+        ax.set_visible(False)
+    axes[0].legend(fontsize=6, loc="best")
+    more = f", the first {shown} of {record.batch} scenarios" if shown < record.batch else ""
+    return _finish(fig, f"Trajectories of the batch ({record.batch} scenarios{more})", record, caption)
+
+
+def fig_distances_batch(record: SimulationRecord, caption: str | None = None) -> Figure:
+    """Every scenario's smallest true distance to any external UAV over time (one line per scenario), against
+    the safety radius; the scenarios that collide are named in the title."""
+    _check_record(record, 0)
+    t = _np(record.t)
+    d = _np(record.distance)  # (K, B, N)
+    closest = np.min(np.where(np.isfinite(d), d, np.inf), axis=2)  # (K, B)
+    radius = safety_radius(record)
+    fig = _new_figure((7.0, 4.2))
+    ax = fig.add_subplot()
+    cmap = ["tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:gray", "tab:olive",
+            "tab:cyan", "tab:red"]
+    for b in range(record.batch):
+        label = _scenario_label(record, b) if record.batch <= 10 else None
+        ax.plot(t, closest[:, b], color=cmap[b % len(cmap)], lw=1.0, alpha=0.8, label=label)
+    if radius is not None:
+        ax.axhline(radius, color="black", ls="--", lw=1.2, label=f"safety radius {radius:g} m")
+    ax.set_ylim(bottom=0.0)
+    hit = [b for b in range(record.batch) if collided_agents(record, b)]
+    verdict = (f"{len(hit)} of {record.batch} scenarios collide: " + ", ".join(str(b) for b in hit[:12])
+               + (" ..." if len(hit) > 12 else "")) if hit else f"none of the {record.batch} scenarios collides"
+    ax.set_title(verdict, fontsize=9)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("smallest true distance to an external UAV [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    return _finish(fig, "True distances of the batch", record, caption)
+
+
+BATCH_FIGURES: dict[str, Callable[..., Figure]] = {
+    "fig5_trajectories_batch": fig5_trajectories_batch,
+    "fig_distances_batch": fig_distances_batch,
+}
+
+
 def has_bounds(record: SimulationRecord) -> bool:
     """Whether the run recorded the robust modes' error bounds (``raicbf``, ``rcbf``)."""
     return record.bound_v is not None and bool(torch.isfinite(record.bound_a).any())
@@ -566,11 +653,12 @@ def save_figures(
             a ``fig11_comparison`` entry is accepted and left to :func:`save_comparison`.
 
     Returns:
-        ``{name: path}`` in the order of :data:`FIGURE_NAMES`.
+        ``{name: path}`` in the order of :data:`FIGURE_NAMES` (then ``fig_bounds`` for the robust modes and
+        the batch figures when ``B > 1``).
     """
     _check_record(record, scenario)
     captions = dict(captions or {})
-    unknown = sorted(set(captions) - set(FIGURE_NAMES) - {COMPARISON_NAME, "fig_bounds"})
+    unknown = sorted(set(captions) - set(FIGURE_NAMES) - set(BATCH_FIGURES) - {COMPARISON_NAME, "fig_bounds"})
     if unknown:
         warnings.warn(f"captions for unknown figures {unknown} are ignored; known: {list(FIGURE_NAMES)}",
                       stacklevel=2)
@@ -582,6 +670,9 @@ def save_figures(
     if has_bounds(record):
         paths["fig_bounds"] = save_figure(fig_bounds(record, scenario, caption=captions.get("fig_bounds")),
                                           out_dir / "fig_bounds.png")
+    if record.batch > 1:
+        for name, build in BATCH_FIGURES.items():
+            paths[name] = save_figure(build(record, caption=captions.get(name)), out_dir / f"{name}.png")
     return paths
 
 

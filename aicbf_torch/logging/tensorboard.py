@@ -1,39 +1,50 @@
 """TensorBoard event files of a closed-loop run, through ``torch.utils.tensorboard``.
 
-:func:`write_tensorboard` logs scenario ``b`` of a
-:class:`~aicbf_torch.sim.record.SimulationRecord` with ``global_step`` = sample index
-``k`` (``record.t[k]`` is its time). Agent indices ``i`` in tags are **1-based**, as in
-the paper (``agent_1`` is UAV-1); input components ``j`` are 1-based too (``u/1`` is
+**Time axis.** Every event's ``step`` is the **simulated time in milliseconds**
+(``step = round(1000 t)``, :func:`time_step`), so TensorBoard's *Step* axis reads simulated
+milliseconds (10 ms apart at ``dt = 0.01``); every event's wall time is the run's start plus
+the simulated time, so the *Relative* axis reads simulated seconds.
+
+**Live.** :class:`LiveEvents` writes the samples while the run goes on (the closed loop calls it
+every ``flush_every`` steps, default :data:`FLUSH_EVERY`) and flushes them to disk, so
+``tensorboard --logdir`` shows a long run as it progresses; :func:`write_tensorboard` writes a
+finished record at once.
+
+External agents are **UAV-1 ... UAV-N** in tags (``distance/UAV-1`` is the first external
+agent, index 0 of ``summary.json``'s lists); input components ``j`` are 1-based (``u/1`` is
 ``u_1``). Tags (stable):
 
-Scalars, one value per sample:
+Scalars, one value per recorded sample:
 
 ==================================  ==========================================================
-``estimation_error/agent_{i}``      ``|z_i - zhat_i|``, full state
-``estimation_error_position/agent_{i}``  ``|p_i - phat_i|``, positions only
-``weight_norm/agent_{i}``           ``|W_i|`` (Frobenius norm of the adaptive weights)
-``barrier_est/agent_{i}``           ``h_i`` the controller used (estimates and margin)
-``barrier_true/agent_{i}``          ``h_i`` on true states (margin 0)
-``margin/agent_{i}``                estimation margin ``|ytilde_i| / sqrt(gamma)``
-``distance/agent_{i}``              true local-external position distance
+``estimation_error/UAV-{i}``        ``|z_i - zhat_i|``, full state
+``estimation_error_position/UAV-{i}``  ``|p_i - phat_i|``, positions only
+``weight_norm/UAV-{i}``             ``|W_i|`` (Frobenius norm of the adaptive weights)
+``barrier_est/UAV-{i}``             ``h_i`` the controller used (estimates and margin)
+``barrier_true/UAV-{i}``            ``h_i`` on true states (margin 0)
+``margin/UAV-{i}``                  estimation margin ``|ytilde_i| / sqrt(gamma)``
+``distance/UAV-{i}``                true local-external position distance [m]
 ``delta``                           CLF relaxation
 ``u/{j}``, ``u_nom/{j}``            applied and nominal input components
-``tracking_error/x``, ``/y``        local position minus destination, per axis
-``tracking_error/norm``             norm of the position tracking error
+``tracking_error/x``, ``/y``        local position minus destination, per axis [m]
+``tracking_error/norm``             norm of the position tracking error [m]
 ``qp_status``                       :class:`aicbf_torch.control.QPStatus` code (0 = optimal)
 ==================================  ==========================================================
 
-Histograms ``weights/agent_{i}``: the flattened adaptive parameters of observer ``i`` at
-each ``record.weight_t`` snapshot (step = nearest sample index).
+The robust modes add ``robust/<bound>/UAV-{i}``.
 
-Images ``figures/<name>``: the PNG files passed in ``figures`` (``{name: path}``, e.g.
-the return value of :func:`aicbf_torch.logging.save_figures`), at step 0.
+Histograms ``weights/UAV-{i}``: the flattened adaptive parameters of observer ``i`` at each
+``record.weight_t`` snapshot.
+
+Images ``figures/<name>``: the PNG files passed in ``figures`` (``{name: path}``, e.g. the
+return value of :func:`aicbf_torch.logging.save_figures`), stored as they are, at step 0.
 
 Text ``run/meta``: ``record.meta`` as JSON, at step 0.
 
-HParams: with ``hparams``, :meth:`SummaryWriter.add_hparams` writes into the same log
-dir (``run_name="."``), so the HParams dashboard lists the run; ``metrics`` keys become
-scalar tags of their own at step 0 and must not repeat a tag above (e.g. use
+HParams: with ``hparams``, the HParams dashboard lists the run (written into the same log dir).
+TensorBoard keeps numeric hparams as 64-bit floats (an integer would read ``64.000``), so
+integers and booleans are written as text (``64``, ``true``); floats stay numbers. ``metrics``
+keys become scalar tags of their own at step 0 and must not repeat a tag above (e.g. use
 ``summary/min_true_distance``).
 """
 
@@ -41,20 +52,23 @@ from __future__ import annotations
 
 import json
 import math
+import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
-from tensorboard.compat.proto.summary_pb2 import Summary
-from torch.utils.tensorboard import SummaryWriter
 
 from ..exceptions import ConfigError
 from ..sim.record import SimulationRecord
 from .figures import _check_record
 
-__all__ = ["scalar_tags", "write_tensorboard"]
+__all__ = ["FLUSH_EVERY", "EventLog", "LiveEvents", "scalar_tags", "time_step", "write_tensorboard"]
+
+FLUSH_EVERY = 100
+"""Default number of control steps between two writes (and flushes) of the live events (1 s at ``dt = 0.01``)."""
 
 _PER_AGENT = (
     "estimation_error",
@@ -67,9 +81,18 @@ _PER_AGENT = (
 )
 
 
+def time_step(t: float) -> int:
+    """The TensorBoard ``step`` of simulated time ``t`` [s]: ``round(1000 t)``, simulated milliseconds."""
+    return int(round(1000.0 * float(t)))
+
+
+def _agent(i: int) -> str:
+    return f"UAV-{i + 1}"
+
+
 def scalar_tags(n_agents: int, n_inputs: int = 2) -> list[str]:
     """The scalar tags :func:`write_tensorboard` writes for ``n_agents`` agents and ``n_inputs`` inputs."""
-    tags = [f"{group}/agent_{i + 1}" for group in _PER_AGENT for i in range(n_agents)]
+    tags = [f"{group}/{_agent(i)}" for group in _PER_AGENT for i in range(n_agents)]
     tags.append("delta")
     tags += [f"u/{j + 1}" for j in range(n_inputs)]
     tags += [f"u_nom/{j + 1}" for j in range(n_inputs)]
@@ -77,8 +100,11 @@ def scalar_tags(n_agents: int, n_inputs: int = 2) -> list[str]:
     return tags
 
 
-def _scalar_columns(record: SimulationRecord, b: int) -> dict[str, torch.Tensor]:
-    """``{tag: (K,) float64 tensor}`` for scenario ``b``, in the order of :func:`scalar_tags`."""
+def _scalar_columns(record: SimulationRecord | SimpleNamespace, b: int) -> dict[str, torch.Tensor]:
+    """``{tag: (K,) float64 tensor}`` for scenario ``b``, in the order of :func:`scalar_tags`.
+
+    ``record`` is a :class:`SimulationRecord` or any object with its per-sample fields
+    (``(K, B, ...)``), ``x_goal`` and ``position_indices``."""
     ix = list(record.position_indices[:2])
 
     def f64(value: torch.Tensor) -> torch.Tensor:
@@ -98,7 +124,7 @@ def _scalar_columns(record: SimulationRecord, b: int) -> dict[str, torch.Tensor]
     for group in _PER_AGENT:
         values = per_agent[group]
         for i in range(values.shape[1]):
-            columns[f"{group}/agent_{i + 1}"] = values[:, i]
+            columns[f"{group}/{_agent(i)}"] = values[:, i]
     columns["delta"] = f64(record.delta[:, b])
     u, u_nom = f64(record.u[:, b]), f64(record.u_nom[:, b])
     for j in range(u.shape[1]):
@@ -111,29 +137,28 @@ def _scalar_columns(record: SimulationRecord, b: int) -> dict[str, torch.Tensor]
     columns["tracking_error/y"] = err[:, 1]
     columns["tracking_error/norm"] = torch.linalg.vector_norm(err, dim=-1)
     columns["qp_status"] = f64(record.qp_status[:, b])
-    if record.bound_v is not None and bool(torch.isfinite(record.bound_a[:, b]).any()):
-        for group, values in (("bound_velocity", record.bound_v), ("error_velocity", record.error_v),
+    bound_v = getattr(record, "bound_v", None)
+    if bound_v is not None and bool(torch.isfinite(record.bound_a[:, b]).any()):
+        for group, values in (("bound_velocity", bound_v), ("error_velocity", record.error_v),
                               ("bound_acceleration", record.bound_a), ("error_acceleration", record.error_a),
                               ("row_worst_case_term", record.robust_term)):
             v = f64(values[:, b])
             for i in range(v.shape[1]):
-                columns[f"robust/{group}/agent_{i + 1}"] = v[:, i]
+                columns[f"robust/{group}/{_agent(i)}"] = v[:, i]
     return columns
 
 
-def _read_png(path: Path) -> np.ndarray:
-    """``(H, W, 3)`` uint8 pixels of a PNG file."""
-    from PIL import Image
-
-    with Image.open(path) as image:
-        return np.asarray(image.convert("RGB"), dtype=np.uint8)
-
-
 def _hparam_value(value: object) -> bool | int | float | str:
-    if isinstance(value, (bool, int, float, str)):
-        return value
+    """What TensorBoard's HParams keeps of ``value``: integers and booleans as text (TensorBoard's numbers are
+    floats: 64 would read 64.000), floats as numbers, lists and dicts as JSON."""
     if isinstance(value, torch.Tensor) and value.numel() == 1:
-        return value.item()
+        value = value.item()
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, (float, str)):
+        return value
     return json.dumps(value, default=str) if isinstance(value, (list, tuple, dict)) else str(value)
 
 
@@ -150,6 +175,117 @@ def _metric_values(metrics: Mapping[str, object]) -> dict[str, float]:
     return out
 
 
+class EventLog:
+    """One run's event file under ``log_dir``, open until :meth:`close` (one writer for every event).
+
+    ``origin``: the wall time [s since the epoch] of simulated time 0 (default: now); an event at simulated
+    time ``t`` carries wall time ``origin + t`` and step :func:`time_step` ``(t)``.
+    """
+
+    def __init__(self, log_dir: str | Path, origin: float | None = None) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.origin = time.time() if origin is None else float(origin)
+        self.writer = SummaryWriter(log_dir=str(self.log_dir), max_queue=1000, flush_secs=3600)
+        self.last_step = -1
+
+    def scalars(self, times: Sequence[float], columns: Mapping[str, torch.Tensor]) -> None:
+        """Write ``columns`` (``{tag: (K,)}``) at the simulated ``times`` (``K`` values) [s]."""
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        tags = list(columns)
+        if not tags or not len(times):
+            return
+        table = torch.stack([columns[tag] for tag in tags], dim=1).tolist()
+        file_writer = self.writer.file_writer
+        for t, row in zip(times, table, strict=True):
+            step = time_step(t)
+            values = [Summary.Value(tag=tag, simple_value=v) for tag, v in zip(tags, row, strict=True)]
+            file_writer.add_summary(Summary(value=values), step, self.origin + float(t))
+            self.last_step = step
+
+    def histograms(self, record: SimulationRecord, b: int) -> None:
+        """The weight snapshots of scenario ``b`` as histograms ``weights/UAV-{i}``."""
+        weights = record.weights
+        if weights.ndim != 4 or weights.shape[0] == 0 or weights.shape[-1] == 0:
+            return
+        if weights.shape[1] != record.batch or weights.shape[2] != record.n_agents:
+            warnings.warn(f"record.weights has shape {tuple(weights.shape)}, not (S, B={record.batch}, "
+                          f"N={record.n_agents}, P); weight histograms are left out", stacklevel=3)
+            return
+        wt = record.weight_t.detach().to("cpu", torch.float64).reshape(-1).tolist()
+        if len(wt) != weights.shape[0]:
+            warnings.warn(f"record.weight_t has {len(wt)} times for {weights.shape[0]} weight snapshots; "
+                          "weight histograms are left out", stacklevel=3)
+            return
+        w = weights[:, b].detach().to("cpu", torch.float64).numpy()
+        for s, t in enumerate(wt):
+            for i in range(w.shape[1]):
+                values = w[s, i]
+                values = values[np.isfinite(values)]
+                if values.size:
+                    self.writer.add_histogram(f"weights/{_agent(i)}", values, global_step=time_step(t),
+                                              walltime=self.origin + t)
+
+    def images(self, figures: Mapping[str, str | Path]) -> None:
+        """The PNG files ``{name: path}`` as images ``figures/<name>`` at step 0, their bytes as they are."""
+        from PIL import Image
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        for name, path in figures.items():
+            data = Path(path).read_bytes()
+            with Image.open(path) as image:
+                width, height = image.size
+            png = Summary.Image(height=height, width=width, colorspace=3, encoded_image_string=data)
+            self.writer.file_writer.add_summary(Summary(value=[Summary.Value(tag=f"figures/{name}", image=png)]),
+                                                0, self.origin)
+
+    def meta(self, meta: Mapping[str, object]) -> None:
+        """``meta`` as JSON text ``run/meta`` at step 0."""
+        if meta:
+            self.writer.add_text("run/meta", "```\n" + json.dumps(meta, indent=2, default=str) + "\n```", 0,
+                                 walltime=self.origin)
+
+    def hparams(self, hparams: Mapping[str, object], metrics: Mapping[str, object] | None = None) -> None:
+        """``hparams`` (and ``metrics``) for the HParams dashboard, into this log dir."""
+        from torch.utils.tensorboard.summary import hparams as hparams_summary
+
+        values = _metric_values(metrics or {})
+        exp, ssi, sei = hparams_summary({str(k): _hparam_value(v) for k, v in hparams.items()}, values)
+        file_writer = self.writer.file_writer
+        for summary in (exp, ssi, sei):
+            file_writer.add_summary(summary, 0, self.origin)
+        for key, value in values.items():
+            self.writer.add_scalar(key, value, 0, walltime=self.origin)
+
+    def flush(self) -> None:
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.flush()
+        self.writer.close()
+
+
+def _check_inputs(figures: Mapping[str, str | Path] | None, hparams: dict | None, metrics: dict | None) -> None:
+    if figures:
+        missing = [str(p) for p in figures.values() if not Path(p).is_file()]
+        if missing:
+            raise ConfigError(f"figure files not found: {missing}; pass the paths written by save_figures")
+    if metrics is not None and hparams is None:
+        warnings.warn("metrics without hparams are not written; pass hparams too", stacklevel=3)
+
+
+def _finish(log: EventLog, record: SimulationRecord, b: int, figures: Mapping[str, str | Path] | None,
+            hparams: dict | None, metrics: dict | None) -> None:
+    log.histograms(record, b)
+    log.images(figures or {})
+    log.meta(record.meta or {})
+    if hparams is not None:
+        log.hparams(hparams, metrics)
+
+
 def write_tensorboard(
     record: SimulationRecord,
     log_dir: str | Path,
@@ -158,16 +294,16 @@ def write_tensorboard(
     hparams: dict | None = None,
     metrics: dict | None = None,
 ) -> Path:
-    """Write scenario ``scenario`` of ``record`` as TensorBoard events under ``log_dir``.
+    """Write scenario ``scenario`` of a finished ``record`` as TensorBoard events under ``log_dir``.
 
     Args:
         record: the run (``K`` samples, ``B`` scenarios, ``N`` agents; see the module
-            docstring for the tags).
+            docstring for the tags and the time axis).
         log_dir: event-file folder (created); ``tensorboard --logdir`` on it or a parent.
-        figures: ``{name: png_path}`` logged as images ``figures/<name>`` (HWC, RGB).
+        figures: ``{name: png_path}`` logged as images ``figures/<name>``.
         scenario: which of the ``B`` scenarios to log.
-        hparams: hyper-parameters for the HParams dashboard (values: bool, int, float,
-            str; others are stored as strings).
+        hparams: hyper-parameters for the HParams dashboard (integers and booleans are
+            written as text, floats as numbers, others as strings).
         metrics: ``{tag: number}`` shown next to ``hparams``; used only with ``hparams``.
 
     Returns:
@@ -178,59 +314,78 @@ def write_tensorboard(
         ConfigError: a figure file is missing.
     """
     _check_record(record, scenario)
-    if figures:
-        missing = [str(p) for p in figures.values() if not Path(p).is_file()]
-        if missing:
-            raise ConfigError(f"figure files not found: {missing}; pass the paths written by save_figures")
-    if metrics is not None and hparams is None:
-        warnings.warn("metrics without hparams are not written; pass hparams too", stacklevel=2)
-    log_dir = Path(log_dir)
-    log_dir.mkdir(parents=True, exist_ok=True)
-    columns = _scalar_columns(record, scenario)
-    tags = list(columns)
-    table = torch.stack(list(columns.values()), dim=1).tolist()
-    with SummaryWriter(log_dir=str(log_dir)) as writer:
-        file_writer = writer.file_writer
-        for k, row in enumerate(table):
-            values = [Summary.Value(tag=tag, simple_value=v) for tag, v in zip(tags, row, strict=True)]
-            file_writer.add_summary(Summary(value=values), k)
-        _write_histograms(writer, record, scenario)
-        for name, path in (figures or {}).items():
-            writer.add_image(f"figures/{name}", _read_png(Path(path)), global_step=0, dataformats="HWC")
-        if record.meta:
-            writer.add_text("run/meta", "```\n" + json.dumps(record.meta, indent=2, default=str) + "\n```", 0)
-        if hparams is not None:
-            writer.add_hparams(
-                {str(k): _hparam_value(v) for k, v in hparams.items()},
-                _metric_values(metrics or {}),
-                run_name=".",
-                global_step=0,
-            )
-        writer.flush()
-    return log_dir
+    _check_inputs(figures, hparams, metrics)
+    log = EventLog(log_dir)
+    try:
+        log.scalars(record.t.detach().to("cpu", torch.float64).tolist(), _scalar_columns(record, scenario))
+        _finish(log, record, scenario, figures, hparams, metrics)
+    finally:
+        log.close()
+    return log.log_dir
 
 
-def _write_histograms(writer: SummaryWriter, record: SimulationRecord, b: int) -> None:
-    weights = record.weights
-    if weights.ndim != 4 or weights.shape[0] == 0 or weights.shape[-1] == 0:
-        return
-    if weights.shape[1] != record.batch or weights.shape[2] != record.n_agents:
-        warnings.warn(f"record.weights has shape {tuple(weights.shape)}, not (S, B={record.batch}, "
-                      f"N={record.n_agents}, P); weight histograms are left out", stacklevel=3)
-        return
-    t = record.t.detach().to("cpu", torch.float64)
-    wt = record.weight_t.detach().to("cpu", torch.float64).reshape(-1)
-    if wt.shape[0] != weights.shape[0]:
-        warnings.warn(f"record.weight_t has {wt.shape[0]} times for {weights.shape[0]} weight snapshots; "
-                      "weight histograms are left out", stacklevel=3)
-        return
-    hi = torch.searchsorted(t, wt).clamp(0, t.shape[0] - 1)
-    lo = (hi - 1).clamp(min=0)
-    steps = torch.where((wt - t[lo]).abs() <= (t[hi] - wt).abs(), lo, hi).tolist()
-    w = weights[:, b].detach().to("cpu", torch.float64).numpy()
-    for s, step in enumerate(steps):
-        for i in range(w.shape[1]):
-            values = w[s, i]
-            values = values[np.isfinite(values)]
-            if values.size:
-                writer.add_histogram(f"weights/agent_{i + 1}", values, global_step=int(step))
+class LiveEvents:
+    """The events of a run written while it goes on: the closed loop's sample hook.
+
+    Pass an instance as ``on_samples`` to :func:`aicbf_torch.sim.closed_loop.run_simulation` with
+    ``samples_every = flush_every``: every call writes the samples recorded since the last one (scenario
+    ``b`` into ``log_dirs[b]``) and flushes them to disk; :meth:`finish` adds the weight histograms, the
+    figures, ``run/meta`` and the hparams from the finished record and closes the files.
+
+    Args:
+        log_dirs: one event folder per logged scenario (scenario ``b`` of the batch into ``log_dirs[b]``).
+        x_goal: ``(B, n)`` destinations; ``position_indices``: the position entries of the state.
+        flush_every: control steps between two writes (see :data:`FLUSH_EVERY`).
+    """
+
+    def __init__(self, log_dirs: Sequence[str | Path], x_goal: torch.Tensor, position_indices: Sequence[int],
+                 flush_every: int = FLUSH_EVERY) -> None:
+        if isinstance(flush_every, bool) or not isinstance(flush_every, int) or flush_every < 1:
+            raise ConfigError(f"the TensorBoard flush interval must be a positive number of steps, got "
+                              f"{flush_every!r}; e.g. {FLUSH_EVERY}")
+        self.flush_every = flush_every
+        origin = time.time()
+        self.logs = [EventLog(d, origin=origin) for d in log_dirs]
+        self.x_goal = x_goal
+        self.position_indices = tuple(position_indices)
+        self.written = 0
+
+    def __call__(self, times: Sequence[float], samples: Mapping[str, Sequence[torch.Tensor]]) -> None:
+        """Write the samples ``written:`` of ``times`` and ``samples`` (``{field: [(B, ...) per sample]}``)."""
+        new = len(times) - self.written
+        if new <= 0:
+            return
+        part = {name: torch.stack(list(values[self.written:])) for name, values in samples.items()}
+        view = SimpleNamespace(**part, x_goal=self.x_goal, position_indices=self.position_indices)
+        for b, log in enumerate(self.logs):
+            log.scalars(times[self.written:], _scalar_columns(view, b))
+            log.flush()
+        self.written = len(times)
+
+    def finish(self, record: SimulationRecord, figures: Mapping[str, str | Path] | None = None,
+               hparams: dict | None = None, metrics: dict | None = None) -> list[Path]:
+        """Write what the run did not stream (samples left, histograms, figures, meta, hparams); close the files."""
+        _check_inputs(figures, hparams, metrics)
+        try:
+            if record.t.shape[0] > self.written:
+                rest = slice(self.written, None)
+                view = SimpleNamespace(**{name: getattr(record, name)[rest] for name in _SAMPLE_FIELDS
+                                          if getattr(record, name) is not None},
+                                       x_goal=self.x_goal, position_indices=self.position_indices)
+                times = record.t[rest].tolist()
+                for b, log in enumerate(self.logs):
+                    log.scalars(times, _scalar_columns(view, b))
+                self.written = record.t.shape[0]
+            for b, log in enumerate(self.logs):
+                _finish(log, record, b, figures if b == 0 else None, hparams, metrics)
+        finally:
+            self.close()
+        return [log.log_dir for log in self.logs]
+
+    def close(self) -> None:
+        for log in self.logs:
+            log.close()
+
+
+_SAMPLE_FIELDS = ("x", "z", "zhat", "weight_norm", "h_true", "h_est", "margin", "distance", "delta", "u", "u_nom",
+                  "qp_status", "bound_v", "bound_a", "error_v", "error_a", "robust_term")

@@ -336,9 +336,13 @@ _NULL = contextlib.nullcontext()
 
 
 @torch.no_grad()
-def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | None = None) -> SimulationResult:
+def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | None = None,
+                   on_samples: Callable[[list[float], dict[str, list[torch.Tensor]]], None] | None = None,
+                   samples_every: int = 100) -> SimulationResult:
     """Run ``sim`` for ``config.T`` seconds; see the module docstring for one step. ``timer`` collects the
-    wall time of each section of the steps."""
+    wall time of each section of the steps. ``on_samples(times, samples)`` is called every ``samples_every``
+    steps and after the last one with the samples recorded so far (``times`` [s], ``{field: [(B, ...)]}``,
+    both growing; e.g. :class:`aicbf_torch.logging.tensorboard.LiveEvents`)."""
     cfg = sim.config
     parts = prepare(sim)
     section = timer if timer is not None else _NoTimer()
@@ -356,7 +360,7 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
     if progress:
         from tqdm.auto import tqdm
 
-        iterator = tqdm(iterator, desc=cfg.name, unit="step", leave=False)
+        iterator = tqdm(iterator, desc=f"{cfg.name} [{cfg.mode}]", unit="step", leave=False)
     robust = parts.robust
     vel_sel = list(controller.config.velocity_indices)
     unbounded = x.new_full((cfg.batch, cfg.n_agents), math.nan)  # (B, N): no robust bound in this mode
@@ -444,6 +448,8 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
                 for name in RECORDED_TENSORS:
                     rec[name].append(sample[name])
                 rec_t.append(t)
+            if on_samples is not None and (k % samples_every == 0 or k == steps):
+                on_samples(rec_t, rec)
             if k % cfg.weight_snapshot_every == 0 or k == steps:
                 metrics.update_stability(bank.field_jacobian(zhat))
                 weight_t.append(t)
