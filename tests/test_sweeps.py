@@ -163,6 +163,7 @@ def test_inline_sweep_writes_reports_hparams_checkpoints_and_resumes(tmp_path):
     assert "## By `activation`" in summary and "time to converge" in summary
     assert (tmp_path / "plots" / "activation.png").stat().st_size > 1000
 
+    assert [r["artifacts"]["tensorboard"] for r in rows] == ["tb/activation=tanh,seed=0", "tb/activation=sin,seed=0"]
     for row in rows:
         ea = EventAccumulator(str(tmp_path / row["artifacts"]["tensorboard"]), size_guidance={"tensors": 0})
         ea.Reload()

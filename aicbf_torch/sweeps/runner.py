@@ -52,6 +52,7 @@ class RunTask:
     checkpoint: bool
     converge_threshold: float
     converge_on: str
+    name: str = ""  # the run's folder name under tb/ (run_name); the run_id when empty
 
 
 @dataclass
@@ -150,7 +151,7 @@ def _hparam_metrics(metrics: dict[str, Any]) -> dict[str, float]:
 def execute_run(task: RunTask) -> dict[str, Any]:
     """Run one configuration and return its row (never raises for a failing run: status ``failed``).
 
-    Writes ``<out_dir>/tb/<run_id>/`` (TensorBoard scalars + hparams) and
+    Writes ``<out_dir>/tb/<name>/`` (TensorBoard scalars + hparams; ``name`` from :func:`run_name`) and
     ``<out_dir>/checkpoints/<run_id>.safetensors`` when the task asks for them; a partial
     folder left by a killed worker is replaced.
     """
@@ -184,7 +185,7 @@ def execute_run(task: RunTask) -> dict[str, Any]:
             if task.tensorboard:
                 from ..logging.tensorboard import write_tensorboard
 
-                rel = Path("tb") / task.run_id
+                rel = Path("tb") / (task.name or task.run_id)
                 shutil.rmtree(out / rel, ignore_errors=True)
                 write_tensorboard(result.record, out / rel, hparams=_hparams(task, cfg),
                                   metrics=_hparam_metrics(metrics))
@@ -357,11 +358,39 @@ def stop_on_signals() -> Iterator[None]:
 _stop_on_signals = stop_on_signals
 
 
+RUN_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._=,+-")
+"""The characters a run name keeps (others become ``_``): safe in a folder name on every file system."""
+
+
+def run_name(params: dict[str, Any], run_id: str, max_len: int = 120) -> str:
+    """A run's readable name from its settings, e.g. ``alpha=0.5,network=mlp,seed=0`` (filesystem-safe; a name
+    longer than ``max_len`` is cut and ends in the first 8 characters of the ``run_id`` hash)."""
+    parts = [f"{k}={v if isinstance(v, str) else json.dumps(v, separators=(',', ':'))}" for k, v in params.items()]
+    name = "".join(c if c in RUN_NAME_CHARS else "_" for c in ",".join(parts)) or run_id
+    name = name.lstrip(".") or run_id
+    return name if len(name) <= max_len else f"{name[:max_len - 9]}-{run_id.rsplit('/', 1)[-1][:8]}"
+
+
+def run_names(runs: list[RunSpec]) -> dict[str, str]:
+    """``{run_id: name}`` of :func:`run_name`, unique within the sweep (a repeated name gets its hash)."""
+    names: dict[str, str] = {}
+    seen: set[str] = set()
+    for r in runs:
+        name = run_name(r.params, r.run_id)
+        if name in seen:
+            name = f"{name}-{r.run_id.rsplit('/', 1)[-1][:8]}"
+        seen.add(name)
+        names[r.run_id] = name
+    return names
+
+
 def _tasks(sweep: Sweep, runs: list[RunSpec], out_dir: Path, tensorboard: bool, checkpoints: bool) -> list[RunTask]:
+    names = run_names(sweep.runs)
     return [
         RunTask(run_id=r.run_id, index=r.index, sweep=sweep.name, scenario=sweep.scenario, params=r.params,
                 overrides=r.overrides, out_dir=str(out_dir), tensorboard=tensorboard, checkpoint=checkpoints,
-                converge_threshold=sweep.converge_threshold, converge_on=sweep.converge_on)
+                converge_threshold=sweep.converge_threshold, converge_on=sweep.converge_on,
+                name=names.get(r.run_id, r.run_id))
         for r in runs
     ]
 
