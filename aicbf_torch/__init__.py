@@ -4,18 +4,62 @@ The main entry points::
 
     from aicbf_torch import get_scenario, simulate
     result = simulate(get_scenario("paper/full-output"))
+
+The names below load their modules on first use, so ``import aicbf_torch`` stays cheap: the solver,
+plotting and TensorBoard libraries are imported only by the parts that need them.
 """
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
-from .barriers import FunctionBarrier, make_barrier
-from .checkpoints import load_observer, save_observer, train_observer
-from .control import ControllerConfig, SafetyController
-from .experiment import compare_modes, run_experiment
-from .laws import LawConfig, PaperLaw, StaticGradientLaw
-from .observers import ObserverBank, ObserverConfig
-from .scenarios import ScenarioConfig, get_scenario
-from .sim.closed_loop import build_simulation, simulate
+_LAZY: dict[str, str] = {
+    "FunctionBarrier": ".barriers",
+    "make_barrier": ".barriers",
+    "load_observer": ".checkpoints",
+    "save_observer": ".checkpoints",
+    "train_observer": ".checkpoints",
+    "ControllerConfig": ".control",
+    "SafetyController": ".control",
+    "compare_modes": ".experiment",
+    "run_experiment": ".experiment",
+    "LawConfig": ".laws",
+    "PaperLaw": ".laws",
+    "StaticGradientLaw": ".laws",
+    "ObserverBank": ".observers",
+    "ObserverConfig": ".observers",
+    "ScenarioConfig": ".scenarios",
+    "get_scenario": ".scenarios",
+    "build_simulation": ".sim.closed_loop",
+    "simulate": ".sim.closed_loop",
+}
+
+if TYPE_CHECKING:
+    from .barriers import FunctionBarrier, make_barrier
+    from .checkpoints import load_observer, save_observer, train_observer
+    from .control import ControllerConfig, SafetyController
+    from .experiment import compare_modes, run_experiment
+    from .laws import LawConfig, PaperLaw, StaticGradientLaw
+    from .observers import ObserverBank, ObserverConfig
+    from .scenarios import ScenarioConfig, get_scenario
+    from .sim.closed_loop import build_simulation, simulate
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module, __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __all__ = [
     "ControllerConfig",

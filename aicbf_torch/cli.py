@@ -121,8 +121,8 @@ def batch_table(summaries: list[dict]) -> str:
              f"{s['min_true_h']:.3f}", str(s["qp_failures"]), str(s["cbf_relaxed_steps"]))
             for b, s in enumerate(summaries)]
     widths = [max(len(h), *(len(r[j]) for r in rows)) for j, h in enumerate(header)]
-    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True))]
-    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)).rstrip()]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows]
     collided = sum(1 for s in summaries if _names(s))
     reached = sum(1 for s in summaries if s["reached_goal"])
     lines.append(f"{len(summaries)} scenarios: {collided} with a collision, {reached} reached the goal")

@@ -16,6 +16,7 @@ operation in a user network) the failure is warned once and the module runs eage
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 import types
@@ -114,7 +115,7 @@ class CompiledForward:
         started = time.perf_counter() if self.compile_s is None else 0.0
         try:
             out = self._fn(module, *args)
-        except _COMPILER_ERRORS as exc:
+        except _compiler_errors() as exc:
             # run eagerly: an error there is the module's own (raised as such); otherwise the compiler failed
             out = module(*args)
             first = str(exc).splitlines()[0] if str(exc) else ""
@@ -127,14 +128,20 @@ class CompiledForward:
         return out
 
 
-_COMPILER_ERRORS: tuple[type[BaseException], ...] = (torch._dynamo.exc.TorchDynamoException,
-                                                     torch._dynamo.exc.FailOnRecompileLimitHit)
-try:
-    from torch._inductor.exc import InductorError
+@functools.cache
+def _compiler_errors() -> tuple[type[BaseException], ...]:
+    """The compiler's own exception types, imported at the first error (torch._dynamo costs a second to import)."""
+    import torch._dynamo.exc
 
-    _COMPILER_ERRORS += (InductorError,)
-except ImportError:  # pragma: no cover - older torch
-    pass
+    errors: tuple[type[BaseException], ...] = (torch._dynamo.exc.TorchDynamoException,
+                                               torch._dynamo.exc.FailOnRecompileLimitHit)
+    try:
+        from torch._inductor.exc import InductorError
+
+        errors += (InductorError,)
+    except ImportError:  # pragma: no cover - older torch
+        pass
+    return errors
 
 
 _COMPILED: dict[str, CompiledForward] = {}

@@ -100,16 +100,17 @@ def markdown(doc: dict, title: str, command: str) -> str:
 
 
 def plot(doc: dict, path: Path, title: str) -> Path:
-    """Collision and goal rates per mode with their 95 % Wilson intervals."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """Collision and goal rates per mode with their 95 % Wilson intervals, and each mode's smallest true distance
+    over its scenarios as a quantile box (box q25 to q75, median, whiskers q05 and max)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     modes = list(doc["modes"])
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
-    for ax, key, ci, label in ((axes[0], "collision_rate", "collision_ci95", "collision rate [%]"),
-                               (axes[1], "goal_rate", "goal_ci95", "goal rate [%]")):
+    fig = Figure(figsize=(13, 3.6), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 3)
+    for ax, key, ci, label in ((axes[0], "collision_rate", "collision_ci95", "scenarios with a collision [%]"),
+                               (axes[1], "goal_rate", "goal_ci95", "scenarios that reach the goal [%]")):
         vals = [100 * doc["modes"][m][key] for m in modes]
         lo = [100 * doc["modes"][m][ci][0] for m in modes]
         hi = [100 * doc["modes"][m][ci][1] for m in modes]
@@ -117,14 +118,27 @@ def plot(doc: dict, path: Path, title: str) -> Path:
                [max(0.0, b - v) for v, b in zip(vals, hi, strict=True)]]
         ax.bar(modes, vals, yerr=err, capsize=4, color="#4C72B0")
         ax.set_ylabel(label)
+        ax.set_xlabel("mode")
         ax.set_ylim(0, 100)
         ax.grid(axis="y", alpha=0.3)
+    stats, positions = [], []
+    for x, m in enumerate(modes):
+        q = doc["modes"][m].get("min_distance_quantiles")
+        if q:
+            stats.append({"label": m, "whislo": q["q05"], "q1": q["q25"], "med": q["median"], "q3": q["q75"],
+                          "whishi": q["max"], "fliers": []})
+            positions.append(x)
+    if stats:
+        axes[2].bxp(stats, positions=positions, widths=0.5, medianprops={"color": "tab:red"})
+    axes[2].set_xticks(range(len(modes)), modes)
+    axes[2].set_ylim(bottom=0.0)
+    axes[2].set_ylabel("smallest true distance in a scenario [m]")
+    axes[2].set_xlabel("mode (box q25-q75, whiskers q05 and max)")
+    axes[2].grid(axis="y", alpha=0.3)
     n = max(a["scenarios"] for a in doc["modes"].values())
     fig.suptitle(f"{title} ({n} scenarios per mode, 95% Wilson intervals)", fontsize=10)
-    fig.tight_layout()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
-    plt.close(fig)
     from ..atomic import atomic_write_bytes
 
     return atomic_write_bytes(path, buffer.getvalue())

@@ -216,9 +216,11 @@ def outlier_lines(rows: Sequence[Mapping[str, Any]], converge_on: str = "positio
 
 def plot_axis(sweep: Sweep, rows: Sequence[Mapping[str, Any]], axis: str, path: str | Path) -> Path:
     """A PNG of every summary metric against ``axis``: one box per axis value (quartiles, whiskers to the last
-    value within 1.5 IQR, every run drawn as a dot), over the other axes and the seeds."""
+    value within 1.5 IQR, every run drawn as a dot, far-out runs named), over the other axes and the seeds."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+
+    from .runner import run_name
 
     ok = [r for r in rows if r.get("status") == "ok"]
     groups = group_rows(ok, [axis])
@@ -240,6 +242,11 @@ def plot_axis(sweep: Sweep, rows: Sequence[Mapping[str, Any]], axis: str, path: 
                 ax.plot(offsets, known, "o", color="tab:blue", alpha=0.6, markersize=3)
         if key == "collisions":
             ax.set_ylim(bottom=0)
+        positions = {_key(values[axis]): x for x, (values, _) in enumerate(groups)}
+        for row, value in find_outliers(ok, key, sweep.converge_on)[:3]:
+            x = positions[_key(row.get("params", {}).get(axis))]
+            ax.annotate(run_name(row.get("params", {}), str(row.get("run_id", ""))), (x, value), fontsize=6,
+                        xytext=(4, 0), textcoords="offset points", va="center", color="tab:red")
         ax.set_xticks(range(len(labels)), labels, rotation=30 if max(map(len, labels or [""])) > 6 else 0)
         ax.set_xlim(-0.6, len(labels) - 0.4)
         full = _header(key, header, sweep.converge_on)
