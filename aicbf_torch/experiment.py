@@ -99,10 +99,12 @@ def run_experiment(
     :data:`aicbf_torch.logging.tensorboard.FLUSH_EVERY`), so TensorBoard shows a long run as it progresses; a
     batch logs its first :data:`MAX_EVENT_SCENARIOS` scenarios (:func:`event_dirs`). ``report`` receives one
     line per stage (simulate, figures, events) with its compute time; ``summary.json`` keeps them under
-    ``timing_s``.
+    ``timing_s`` (``build``, ``simulate``, ``figures``, ``events`` [s of compute time]).
     """
     say = report or (lambda line: None)
+    started = time.perf_counter()
     sim = build_simulation(config, network=network, barrier=barrier, bank=bank)
+    timing = {"build": time.perf_counter() - started}
     live = None
     if out_dir is not None and tensorboard:
         from .logging.tensorboard import FLUSH_EVERY, LiveEvents
@@ -120,8 +122,9 @@ def run_experiment(
         if live is not None:
             live.close()
         raise
-    timing = {"simulate": time.perf_counter() - started}
-    say(f"simulated in {timing['simulate']:.2f} s")
+    timing["simulate"] = time.perf_counter() - started
+    say(f"simulated in {timing['simulate']:.2f} s (building the observers, controller and plant took "
+        f"{timing['build']:.2f} s)")
     if out_dir is None:
         return result
     out = Path(out_dir)

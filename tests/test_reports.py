@@ -112,7 +112,7 @@ def test_run_of_a_batch_prints_every_scenario_and_its_stages(tmp_path, capsys):
     assert "simulated in" in captured.err and "figures:" in captured.err and "events:" in captured.err
     doc = json.loads((out / "summary.json").read_text())
     assert doc["agent_index"] == "0-based; UAV-k is index k-1"
-    assert set(doc["timing_s"]) == {"simulate", "figures", "events"}
+    assert set(doc["timing_s"]) == {"build", "simulate", "figures", "events"}
     assert len(doc["batch"]) == 2
     assert sorted(p.name for p in (out / "tb").iterdir()) == ["scenario_0", "scenario_1"]
     assert (out / "fig5_trajectories_batch.png").stat().st_size > 1000

@@ -40,6 +40,7 @@ collision test is on **true** states: distance below ``meta["safety_radius"]``
 
 from __future__ import annotations
 
+import io
 import math
 import textwrap
 import warnings
@@ -52,6 +53,7 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
+from matplotlib.ticker import FuncFormatter
 
 from ..exceptions import ConfigError, ShapeError
 from ..sim.record import SimulationRecord
@@ -227,6 +229,11 @@ def _finish(fig: Figure, title: str, record: SimulationRecord, caption: str | No
     fig.suptitle(f"{title} ({', '.join(parts)})" if parts else title)
     _add_caption(fig, caption)
     return fig
+
+
+def _plain_ticks(ax: Axes) -> None:
+    """Plain-text labels (``1e+03``) on a log axis's ticks: mathtext labels (``10^3``) cost a parse each."""
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
 
 
 def _mark_destination(ax: Axes, goal: np.ndarray, label: str | None = "destination") -> None:
@@ -429,6 +436,9 @@ def fig10_delta(record: SimulationRecord, scenario: int = 0, caption: str | None
     positive = finite[finite > 0]
     if positive.size and finite.max() > 100 * np.median(positive):
         ax.set_yscale("symlog", linthresh=max(float(np.median(positive)), 1e-6))
+        _plain_ticks(ax)
+        if float(np.nanmin(delta)) >= -1e-9 * float(finite.max()):
+            ax.set_ylim(bottom=0.0)  # delta >= 0 up to round-off: no empty negative decades
         ax.set_ylabel("delta [-] (symmetric log scale)")
     else:
         ax.set_ylabel("delta [-]")
@@ -553,6 +563,7 @@ def fig_bounds(record: SimulationRecord, scenario: int = 0, caption: str | None 
         held = float(np.mean(e <= b + 1e-9))
         ax.set_ylabel(label)
         ax.set_yscale("symlog", linthresh=1e-3)
+        _plain_ticks(ax)
         ax.grid(alpha=0.3)
         ax.set_title(f"bound holds in {100 * held:.2f}% of the recorded samples", fontsize=9)
     axes[0].legend(fontsize=6, ncol=2, loc="upper right")
@@ -630,11 +641,31 @@ def fig11_comparison(
     return fig
 
 
+PNG_COMPRESS_LEVEL = 1
+"""zlib level of the PNG files: the fastest, files within a few per cent of the default level's size."""
+
+
+def png_bytes(fig: Figure, dpi: int = DPI) -> bytes:
+    """``fig`` as PNG bytes (RGB): drawn once on its Agg canvas, the layout included, then encoded.
+
+    The same pixels as ``fig.savefig(..., format="png")``, which draws the figure twice (once to lay it out,
+    once to render) and compresses harder."""
+    from PIL import Image
+
+    fig.set_dpi(dpi)
+    canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else FigureCanvasAgg(fig)
+    canvas.draw()
+    buffer = io.BytesIO()
+    Image.fromarray(np.asarray(canvas.buffer_rgba())[..., :3]).save(buffer, format="png",
+                                                                     compress_level=PNG_COMPRESS_LEVEL)
+    return buffer.getvalue()
+
+
 def save_figure(fig: Figure, path: str | Path, dpi: int = DPI) -> Path:
-    """Write ``fig`` as a PNG at ``path`` (parent folders created) and return the path."""
+    """Write ``fig`` as a PNG at ``path`` (parent folders created; :func:`png_bytes`) and return the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi, format="png")
+    path.write_bytes(png_bytes(fig, dpi))
     return path
 
 
