@@ -199,7 +199,8 @@ def cmd_train_observer(args: argparse.Namespace) -> int:
     summary = train_observer(cfg, out, progress=not args.quiet)
 
     print(f"saved the trained observers of {cfg.name} to {args.out} "
-          f"(final |z - zhat| per agent: {[round(e, 4) for e in summary['final_est_error']]})")
+          "(final |z - zhat|: " + ", ".join(f"UAV-{i + 1} {e:.4f}" for i, e in enumerate(summary["final_est_error"]))
+          + ")")
     return 0
 
 

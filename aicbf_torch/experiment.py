@@ -57,13 +57,14 @@ def captions_from_summary(summary: dict) -> dict[str, str]:
         + f"; min true distance {summary['min_true_distance']:.3f}"
     )
     goal = f"goal error {summary['goal_error']:.3f} ({'reached' if summary['reached_goal'] else 'NOT reached'})"
-    est = ", ".join(f"{e:.3f}" for e in summary["final_est_error"])
+    est = ", ".join(f"UAV-{i + 1} {e:.3f}" for i, e in enumerate(summary["final_est_error"]))
     return {
         "fig4_snapshots": f"{summary['scenario']} [{summary['mode']}]: {goal}; {safety}",
         "fig5_trajectories": f"{goal}; {safety}",
         "fig6a_estimates": f"final |z - zhat| per agent: {est}; margin bounds |z - zhat| in "
         f"{100 * summary['margin_validity']:.1f}% of steps",
-        "fig7_weights": "final |W_i|: " + ", ".join(f"{w:.2f}" for w in summary["final_weight_norm"]),
+        "fig7_weights": "final |W_i|: " + ", ".join(f"UAV-{i + 1} {w:.2f}"
+                                                   for i, w in enumerate(summary["final_weight_norm"])),
         "fig8_tracking": goal,
         "fig9_barriers": f"min h (controller, estimates) {summary['min_est_h']:.3f}; "
         f"min h on true states (no margin) {summary['min_true_h']:.3f}",

@@ -183,7 +183,7 @@ def test_overwrite_replaces_the_run_folder_whole(tmp_path, monkeypatch, capsys):
     class Result:
         summary = dict.fromkeys(("scenario", "mode", "goal_error", "reached_goal", "min_true_distance", "collisions",
                                  "min_true_h", "min_est_h", "margin_validity", "qp_failures", "cbf_relaxed_steps",
-                                 "wall_time_s"), 0)
+                                 "wall_time_s"), 0) | {"collisions": [], "collided_with": []}
 
     def fake_run(cfg, folder, **kwargs):
         seen["entries"] = sorted(p.name for p in Path(folder).iterdir())

@@ -125,3 +125,22 @@ def test_a_bad_flush_interval_is_refused_before_any_run(tmp_path, capsys):
     assert main(["run", "paper", "--T", "0.1", "--out", str(tmp_path / "x"), "--tb-flush-every", "0"]) == 2
     assert "--tb-flush-every must be a positive" in capsys.readouterr().err
     assert not Path(tmp_path / "x").exists()
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_claims_progress_names_the_run_under_way(capsys):
+    from aicbf_torch.claims import run_all
+
+    results = run_all(names=("static", "fig11_cbf"), T=0.05, progress=True)
+    assert set(results) == {"static", "fig11_cbf"}
+    err = capsys.readouterr().err
+    assert "claims" in err and "2/2" in err
+    assert "paper-static/full-output" in err and "fig11/full-output mode=cbf" in err
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_progress_bars_are_named_by_mode(capsys):
+    from aicbf_torch import get_scenario, simulate
+
+    simulate(get_scenario("fig11/full-output", mode="cbf", T=0.05), progress=True)
+    assert "fig11/full-output [cbf]" in capsys.readouterr().err
