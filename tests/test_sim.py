@@ -49,6 +49,7 @@ def test_same_seed_gives_identical_summary(tmp_path):
               "--no-tensorboard"])
         doc = json.loads((out / "summary.json").read_text())
         doc.pop("wall_time_s")
+        assert set(doc.pop("timing_s")) == {"build", "simulate"}  # compute times, like wall_time_s
         docs.append(doc)
     assert docs[0] == docs[1]
     assert docs[0]["seed"] == 3
