@@ -74,6 +74,15 @@ def captions_from_summary(summary: dict) -> dict[str, str]:
     }
 
 
+def batch_caption(summaries: list[dict]) -> str:
+    """What a batch's figures show, measured on the true states: collisions and goals over its scenarios."""
+    hit = [f"{s['batch_index']} ({', '.join(s['collided_with'])})" for s in summaries if s["collided_with"]]
+    reached = sum(1 for s in summaries if s["reached_goal"])
+    closest = min(s["min_true_distance"] for s in summaries)
+    return (f"{len(summaries)} scenarios: " + (f"collisions in {', '.join(hit)}" if hit else "no collision")
+            + f"; goal reached in {reached}; smallest true distance {closest:.3f} m")
+
+
 def event_dirs(out_dir: str | Path, batch: int) -> list[Path]:
     """Where :func:`run_experiment` writes TensorBoard events: ``tb`` for one scenario, ``tb/scenario_<b>`` for
     the first :data:`MAX_EVENT_SCENARIOS` scenarios of a batch (``b`` the summary's ``batch_index``)."""
@@ -137,7 +146,13 @@ def run_experiment(
         started = time.perf_counter()
         from .logging.figures import save_figures
 
-        paths = save_figures(result.record, out, captions=captions_from_summary(result.summary))
+        captions = captions_from_summary(result.summary)
+        if len(result.summaries) > 1:
+            captions = {name: f"scenario 0 of {len(result.summaries)} (the _batch figures show all): {text}"
+                        for name, text in captions.items()}
+            captions.update(dict.fromkeys(("fig5_trajectories_batch", "fig_distances_batch"),
+                                          batch_caption(result.summaries)))
+        paths = save_figures(result.record, out, captions=captions)
         timing["figures"] = time.perf_counter() - started
         say(f"figures: {len(paths)} PNG in {timing['figures']:.2f} s")
     if live is not None:
