@@ -340,7 +340,8 @@ def fig6a_estimates(record: SimulationRecord, scenario: int = 0, caption: str | 
             ax.plot(t, zhat[:, i, j], color=c, lw=1.5, ls="--", label="estimate")
             ax.set_ylabel(f"{name} {axis} [m]")
             ax.grid(alpha=0.3)
-        axes[i, 0].legend(fontsize=7, loc="best")
+        if i == 0:
+            axes[0, 0].legend(fontsize=7, loc="best")  # the same solid / dashed key for every row
     for j in range(2):
         axes[-1, j].set_xlabel("t [s]")
     axes[0, 0].set_title("x position")
