@@ -159,7 +159,9 @@ def run_experiment(
         started = time.perf_counter()
         live.finish(result.record, figures=paths)
         timing["events"] = time.perf_counter() - started
-        say(f"events: finished {len(live.logs)} TensorBoard run(s) in {timing['events']:.2f} s")
+        more = (f" (the first {len(live.logs)} of {config.batch} scenarios; summary.json holds every one)"
+                if len(live.logs) < config.batch else "")
+        say(f"events: finished {len(live.logs)} TensorBoard run(s) in {timing['events']:.2f} s{more}")
     write_json(out / "summary.json", summary_document(result, timing))
     return result
 
