@@ -63,17 +63,17 @@ def test_no_outlier_section_without_far_values():
 
 
 def test_box_plots_have_units_and_no_negative_counts(tmp_path, monkeypatch):
-    from matplotlib.figure import Figure
+    from aicbf_torch.logging import figures
 
     sweep = _sweep()
     drawn = {}
-    real = Figure.savefig
+    real = figures.png_bytes
 
     def keep(fig, *args, **kwargs):
         drawn["fig"] = fig
         return real(fig, *args, **kwargs)
 
-    monkeypatch.setattr(Figure, "savefig", keep)
+    monkeypatch.setattr(figures, "png_bytes", keep)
     path = plot_axis(sweep, _rows(sweep), "alpha", tmp_path / "alpha.png")
     assert path.stat().st_size > 1000
     axes = drawn["fig"].axes

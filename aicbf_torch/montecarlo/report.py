@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 from collections import defaultdict
 from pathlib import Path
 
@@ -137,11 +136,10 @@ def plot(doc: dict, path: Path, title: str) -> Path:
     axes[2].grid(axis="y", alpha=0.3)
     n = max(a["scenarios"] for a in doc["modes"].values())
     fig.suptitle(f"{title} ({n} scenarios per mode, 95% Wilson intervals)", fontsize=10)
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110)
     from ..atomic import atomic_write_bytes
+    from ..logging.figures import png_bytes
 
-    return atomic_write_bytes(path, buffer.getvalue())
+    return atomic_write_bytes(path, png_bytes(fig, dpi=110))
 
 
 def write_reports(rows: list[dict], modes: list[str], out_dir: str | Path, title: str, command: str) -> dict:

@@ -255,10 +255,9 @@ def plot_axis(sweep: Sweep, rows: Sequence[Mapping[str, Any]], axis: str, path: 
         ax.set_xlabel(f"{axis} (swept setting)")
         ax.grid(alpha=0.3)
     fig.suptitle(f"sweep {sweep.name}: metrics by {axis} (boxes: quartiles and median over the runs; dots: runs)")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    return path
+    from ..logging.figures import save_figure
+
+    return save_figure(fig, path, dpi=90)
 
 
 def write_reports(sweep: Sweep, rows: Sequence[Mapping[str, Any]], out_dir: str | Path) -> dict[str, Path]:
