@@ -144,3 +144,15 @@ def test_progress_bars_are_named_by_mode(capsys):
 
     simulate(get_scenario("fig11/full-output", mode="cbf", T=0.05), progress=True)
     assert "fig11/full-output [cbf]" in capsys.readouterr().err
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_the_loop_hands_its_samples_over_every_k_steps():
+    from aicbf_torch import get_scenario
+    from aicbf_torch.sim.closed_loop import build_simulation, run_simulation
+
+    sim = build_simulation(get_scenario("paper", T=0.1))
+    seen = []
+    run_simulation(sim, on_samples=lambda times, samples: seen.append((len(times), len(samples["distance"]))),
+                   samples_every=4)
+    assert seen == [(1, 1), (5, 5), (9, 9), (11, 11)]  # steps 0, 4, 8 and the last (10)
