@@ -263,7 +263,7 @@ def plot_axis(sweep: Sweep, rows: Sequence[Mapping[str, Any]], axis: str, path: 
 def write_reports(sweep: Sweep, rows: Sequence[Mapping[str, Any]], out_dir: str | Path) -> dict[str, Path]:
     """Write ``results.csv``, ``summary.md`` and ``plots/<axis>.png`` under ``out_dir``; returns the paths.
 
-    One plot per swept axis (the seeds are what the error bars run over; a sweep of seeds alone gets
+    One plot per swept axis (the seeds are what the boxes run over; a sweep of seeds alone gets
     ``plots/seed.png``).
     """
     out = Path(out_dir)
