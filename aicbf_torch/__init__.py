@@ -4,19 +4,67 @@ The main entry points::
 
     from aicbf_torch import get_scenario, simulate
     result = simulate(get_scenario("paper/full-output"))
+
+The names below load their modules on first use, so ``import aicbf_torch`` stays cheap: the solver,
+plotting and TensorBoard libraries are imported only by the parts that need them.
 """
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
-from .barriers import FunctionBarrier, make_barrier
-from .checkpoints import load_observer, save_observer
-from .control import ControllerConfig, SafetyController
-from .experiment import compare_modes, run_experiment
-from .laws import LawConfig, PaperLaw, StaticGradientLaw
-from .observers import ObserverBank, ObserverConfig
-from .scenarios import ScenarioConfig, get_scenario
-from .sim.closed_loop import build_simulation, simulate
-from .training import train_observer
+_LAZY: dict[str, str] = {
+    "FunctionBarrier": ".barriers",
+    "make_barrier": ".barriers",
+    "load_observer": ".checkpoints",
+    "save_observer": ".checkpoints",
+    "train_observer": ".training",
+    "ControllerConfig": ".control",
+    "SafetyController": ".control",
+    "compare_modes": ".experiment",
+    "run_experiment": ".experiment",
+    "LawConfig": ".laws",
+    "PaperLaw": ".laws",
+    "StaticGradientLaw": ".laws",
+    "ObserverBank": ".observers",
+    "ObserverConfig": ".observers",
+    "ScenarioConfig": ".scenarios",
+    "get_scenario": ".scenarios",
+    "build_simulation": ".sim.closed_loop",
+    "simulate": ".sim.closed_loop",
+}
+
+if TYPE_CHECKING:
+    from .barriers import FunctionBarrier, make_barrier
+    from .checkpoints import load_observer, save_observer
+    from .control import ControllerConfig, SafetyController
+    from .experiment import compare_modes, run_experiment
+    from .laws import LawConfig, PaperLaw, StaticGradientLaw
+    from .observers import ObserverBank, ObserverConfig
+    from .scenarios import ScenarioConfig, get_scenario
+    from .sim.closed_loop import build_simulation, simulate
+    from .training import train_observer
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is not None:
+        value = getattr(importlib.import_module(module, __name__), name)
+    elif not name.startswith("_") and importlib.util.find_spec(f"{__name__}.{name}") is not None:
+        value = importlib.import_module(f".{name}", __name__)  # a subpackage, e.g. aicbf_torch.sim
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __all__ = [
     "ControllerConfig",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -13,7 +14,15 @@ from .barriers.base import Barrier
 from .jsonsafe import dumps
 from .observers.bank import ObserverBank
 from .scenarios.config import ScenarioConfig
-from .sim.closed_loop import SimulationResult, simulate
+from .sim.closed_loop import SimulationResult, build_simulation, run_simulation
+
+MAX_EVENT_SCENARIOS = 16
+"""A batch writes TensorBoard events for its first this many scenarios (``tb/scenario_<b>``); every scenario's
+summary is in ``summary.json`` either way."""
+AGENT_INDEX_NOTE = "0-based; UAV-k is index k-1"
+"""The ``agent_index`` note of ``summary.json``: how its lists and keys of external agents (``collisions``,
+``first_collision_time``, ``*_per_agent``; the same in ``comparison.json``, ``claims.json`` and the result rows)
+number the agents a person reads as UAV-k."""
 
 COMPARE_MODES = ("none", "cbf", "aicbf", "raicbf", "oracle")
 """The modes :func:`compare_modes` runs by default: the paper's three of Fig. 11, the robust AI-CBF and the oracle."""
@@ -26,11 +35,15 @@ def write_json(path: str | Path, data: object) -> Path:
     return atomic_write_bytes(path, text.encode())
 
 
-def summary_document(result: SimulationResult) -> dict:
-    """The ``summary.json`` content: scenario 0's summary, every scenario's under ``batch`` when B > 1."""
+def summary_document(result: SimulationResult, timing_s: dict[str, float] | None = None) -> dict:
+    """The ``summary.json`` content: scenario 0's summary, every scenario's under ``batch`` when B > 1, the
+    ``agent_index`` note (:data:`AGENT_INDEX_NOTE`) and, with ``timing_s``, the compute time of each stage [s]."""
     doc = dict(result.summary)
     if len(result.summaries) > 1:
         doc["batch"] = result.summaries
+    doc["agent_index"] = AGENT_INDEX_NOTE
+    if timing_s is not None:
+        doc["timing_s"] = dict(timing_s)
     doc["config"] = result.config.to_dict()
     return doc
 
@@ -44,13 +57,14 @@ def captions_from_summary(summary: dict) -> dict[str, str]:
         + f"; min true distance {summary['min_true_distance']:.3f}"
     )
     goal = f"goal error {summary['goal_error']:.3f} ({'reached' if summary['reached_goal'] else 'NOT reached'})"
-    est = ", ".join(f"{e:.3f}" for e in summary["final_est_error"])
+    est = ", ".join(f"UAV-{i + 1} {e:.3f}" for i, e in enumerate(summary["final_est_error"]))
     return {
         "fig4_snapshots": f"{summary['scenario']} [{summary['mode']}]: {goal}; {safety}",
         "fig5_trajectories": f"{goal}; {safety}",
         "fig6a_estimates": f"final |z - zhat| per agent: {est}; margin bounds |z - zhat| in "
         f"{100 * summary['margin_validity']:.1f}% of steps",
-        "fig7_weights": "final |W_i|: " + ", ".join(f"{w:.2f}" for w in summary["final_weight_norm"]),
+        "fig7_weights": "final |W_i|: " + ", ".join(f"UAV-{i + 1} {w:.2f}"
+                                                   for i, w in enumerate(summary["final_weight_norm"])),
         "fig8_tracking": goal,
         "fig9_barriers": f"min h (controller, estimates) {summary['min_est_h']:.3f}; "
         f"min h on true states (no margin) {summary['min_true_h']:.3f}",
@@ -58,6 +72,22 @@ def captions_from_summary(summary: dict) -> dict[str, str]:
         f"QP failures {summary['qp_failures']}",
         "fig_distances": safety,
     }
+
+
+def batch_caption(summaries: list[dict]) -> str:
+    """What a batch's figures show, measured on the true states: collisions and goals over its scenarios."""
+    hit = [f"{s['batch_index']} ({', '.join(s['collided_with'])})" for s in summaries if s["collided_with"]]
+    reached = sum(1 for s in summaries if s["reached_goal"])
+    closest = min(s["min_true_distance"] for s in summaries)
+    return (f"{len(summaries)} scenarios: " + (f"collisions in {', '.join(hit)}" if hit else "no collision")
+            + f"; goal reached in {reached}; smallest true distance {closest:.3f} m")
+
+
+def event_dirs(out_dir: str | Path, batch: int) -> list[Path]:
+    """Where :func:`run_experiment` writes TensorBoard events: ``tb`` for one scenario, ``tb/scenario_<b>`` for
+    the first :data:`MAX_EVENT_SCENARIOS` scenarios of a batch (``b`` the summary's ``batch_index``)."""
+    tb = Path(out_dir) / "tb"
+    return [tb] if batch == 1 else [tb / f"scenario_{b}" for b in range(min(batch, MAX_EVENT_SCENARIOS))]
 
 
 def run_experiment(
@@ -70,23 +100,69 @@ def run_experiment(
     figures: bool = True,
     tensorboard: bool = True,
     progress: bool = False,
+    flush_every: int | None = None,
+    report: Callable[[str], None] | None = None,
 ) -> SimulationResult:
-    """Run ``config``; with ``out_dir``, write ``summary.json``, PNG figures and ``tb/`` events there."""
-    result = simulate(config, network=network, barrier=barrier, bank=bank, progress=progress)
+    """Run ``config``; with ``out_dir``, write ``summary.json``, PNG figures and ``tb/`` events there.
+
+    The events are written while the run goes on, flushed every ``flush_every`` control steps (default
+    :data:`aicbf_torch.logging.tensorboard.FLUSH_EVERY`), so TensorBoard shows a long run as it progresses; a
+    batch logs its first :data:`MAX_EVENT_SCENARIOS` scenarios (:func:`event_dirs`). ``report`` receives one
+    line per stage (simulate, figures, events) with its compute time; ``summary.json`` keeps them under
+    ``timing_s`` (``build``, ``simulate``, ``figures``, ``events`` [s of compute time]).
+    """
+    say = report or (lambda line: None)
+    started = time.perf_counter()
+    sim = build_simulation(config, network=network, barrier=barrier, bank=bank)
+    timing = {"build": time.perf_counter() - started}
+    live = None
+    if out_dir is not None and tensorboard:
+        from .logging.tensorboard import FLUSH_EVERY, LiveEvents
+
+        flush_every = FLUSH_EVERY if flush_every is None else flush_every
+        live = LiveEvents(event_dirs(out_dir, config.batch), sim.x_goal, sim.local.position_indices, flush_every)
+    what = f"{config.name} [{config.mode}]" + (f", {config.batch} scenarios" if config.batch > 1 else "")
+    say(f"simulating {what}: {config.T:g} s of simulated time, {config.steps} steps"
+        + (f"; events stream to {Path(out_dir) / 'tb'} every {live.flush_every} steps" if live else ""))
+    started = time.perf_counter()
+    try:
+        result = run_simulation(sim, progress=progress, on_samples=live,
+                                samples_every=live.flush_every if live else config.steps + 1)
+    except BaseException:
+        if live is not None:
+            live.close()
+        raise
+    timing["simulate"] = time.perf_counter() - started
+    say(f"simulated in {timing['simulate']:.2f} s (building the observers, controller and plant took "
+        f"{timing['build']:.2f} s)")
     if out_dir is None:
         return result
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    if len(result.summaries) > 1:
+        result.record.meta.setdefault("seeds", [s["seed"] for s in result.summaries])
     paths = {}
     if figures:
+        started = time.perf_counter()
         from .logging.figures import save_figures
 
-        paths = save_figures(result.record, out, captions=captions_from_summary(result.summary))
-    if tensorboard:
-        from .logging.tensorboard import write_tensorboard
-
-        write_tensorboard(result.record, out / "tb", figures=paths)
-    write_json(out / "summary.json", summary_document(result))
+        captions = captions_from_summary(result.summary)
+        if len(result.summaries) > 1:
+            captions = {name: f"scenario 0 of {len(result.summaries)} (the _batch figures show all): {text}"
+                        for name, text in captions.items()}
+            captions.update(dict.fromkeys(("fig5_trajectories_batch", "fig_distances_batch"),
+                                          batch_caption(result.summaries)))
+        paths = save_figures(result.record, out, captions=captions)
+        timing["figures"] = time.perf_counter() - started
+        say(f"figures: {len(paths)} PNG in {timing['figures']:.2f} s")
+    if live is not None:
+        started = time.perf_counter()
+        live.finish(result.record, figures=paths)
+        timing["events"] = time.perf_counter() - started
+        more = (f" (the first {len(live.logs)} of {config.batch} scenarios; summary.json holds every one)"
+                if len(live.logs) < config.batch else "")
+        say(f"events: finished {len(live.logs)} TensorBoard run(s) in {timing['events']:.2f} s{more}")
+    write_json(out / "summary.json", summary_document(result, timing))
     return result
 
 
@@ -98,13 +174,19 @@ def compare_modes(
     figures: bool = True,
     tensorboard: bool = True,
     progress: bool = False,
+    flush_every: int | None = None,
+    report: Callable[[str], None] | None = None,
 ) -> dict[str, SimulationResult]:
-    """Run ``config`` in each mode (the paper's Fig. 11, plus ``raicbf`` and the ``oracle``) and draw the comparison."""
+    """Run ``config`` in each mode (the paper's Fig. 11, plus ``raicbf`` and the ``oracle``) and draw the comparison.
+
+    Each mode's outputs go to ``out_dir/<mode>`` (see :func:`run_experiment`); ``comparison.json`` holds the
+    summaries by mode (numbered as ``summary.json``)."""
     results = {}
     for mode in modes:
         sub = None if out_dir is None else Path(out_dir) / mode
         results[mode] = run_experiment(
-            config.replace(mode=mode), sub, figures=figures, tensorboard=tensorboard, progress=progress
+            config.replace(mode=mode), sub, figures=figures, tensorboard=tensorboard, progress=progress,
+            flush_every=flush_every, report=report,
         )
     if out_dir is not None:
         out = Path(out_dir)

@@ -20,6 +20,16 @@ written by :func:`save_figures` as ``<name>.png``:
 ``fig_bounds``         robust modes only: the error bounds beside the true errors
 =====================  ==============================================================
 
+A run of ``B > 1`` scenarios (``aicbf run --batch B``) adds two figures of the whole batch, written by
+:func:`save_figures` as well:
+
+===========================  ========================================================
+``fig5_trajectories_batch``  one trajectory panel per scenario (the first
+                             :data:`MAX_FACETS`), collisions named in the panel title
+``fig_distances_batch``      every scenario's smallest true distance to any external
+                             UAV over time, overlaid, against the safety radius
+===========================  ========================================================
+
 The three-mode comparison of Fig. 11 is :func:`fig11_comparison`, written by
 :func:`save_comparison` as ``fig11_comparison.png``.
 
@@ -30,6 +40,7 @@ collision test is on **true** states: distance below ``meta["safety_radius"]``
 
 from __future__ import annotations
 
+import io
 import math
 import textwrap
 import warnings
@@ -42,6 +53,7 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
+from matplotlib.ticker import FuncFormatter
 
 from ..exceptions import ConfigError, ShapeError
 from ..sim.record import SimulationRecord
@@ -61,7 +73,9 @@ __all__ = [
     "fig9_barriers",
     "fig10_delta",
     "fig11_comparison",
+    "fig5_trajectories_batch",
     "fig_distances",
+    "fig_distances_batch",
     "safety_radius",
     "save_comparison",
     "save_figure",
@@ -69,6 +83,8 @@ __all__ = [
 ]
 
 DPI = 110
+MAX_FACETS = 16
+"""At most this many scenarios get a panel of their own in :func:`fig5_trajectories_batch`."""
 SNAPSHOT_TIMES: tuple[float, ...] = (0.0, 3.0, 7.0, 10.0)
 COMPARISON_NAME = "fig11_comparison"
 LOCAL_COLOR = "tab:red"
@@ -215,6 +231,11 @@ def _finish(fig: Figure, title: str, record: SimulationRecord, caption: str | No
     return fig
 
 
+def _plain_ticks(ax: Axes) -> None:
+    """Plain-text labels (``1e+03``) on a log axis's ticks: mathtext labels (``10^3``) cost a parse each."""
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
+
+
 def _mark_destination(ax: Axes, goal: np.ndarray, label: str | None = "destination") -> None:
     ax.plot(goal[0], goal[1], "o", markersize=10, markerfacecolor="none", markeredgecolor="black",
             markeredgewidth=2, label=label, zorder=5)
@@ -319,7 +340,8 @@ def fig6a_estimates(record: SimulationRecord, scenario: int = 0, caption: str | 
             ax.plot(t, zhat[:, i, j], color=c, lw=1.5, ls="--", label="estimate")
             ax.set_ylabel(f"{name} {axis} [m]")
             ax.grid(alpha=0.3)
-        axes[i, 0].legend(fontsize=7, loc="best")
+        if i == 0:
+            axes[0, 0].legend(fontsize=7, loc="best")  # the same solid / dashed key for every row
     for j in range(2):
         axes[-1, j].set_xlabel("t [s]")
     axes[0, 0].set_title("x position")
@@ -415,6 +437,9 @@ def fig10_delta(record: SimulationRecord, scenario: int = 0, caption: str | None
     positive = finite[finite > 0]
     if positive.size and finite.max() > 100 * np.median(positive):
         ax.set_yscale("symlog", linthresh=max(float(np.median(positive)), 1e-6))
+        _plain_ticks(ax)
+        if float(np.nanmin(delta)) >= -1e-9 * float(finite.max()):
+            ax.set_ylim(bottom=0.0)  # delta >= 0 up to round-off: no empty negative decades
         ax.set_ylabel("delta [-] (symmetric log scale)")
     else:
         ax.set_ylabel("delta [-]")
@@ -443,6 +468,79 @@ def fig_distances(record: SimulationRecord, scenario: int = 0, caption: str | No
                            "distance [m]", caption, extra)
 
 
+def _scenario_label(record: SimulationRecord, b: int) -> str:
+    seeds = (record.meta or {}).get("seeds")
+    seed = f", seed {seeds[b]}" if isinstance(seeds, Sequence) and len(seeds) == record.batch else ""
+    return f"scenario {b}{seed}"
+
+
+def fig5_trajectories_batch(record: SimulationRecord, caption: str | None = None) -> Figure:
+    """Fig. 5 for every scenario of the batch: one trajectory panel per scenario (the first :data:`MAX_FACETS`),
+    the panel title naming the scenario (``batch_index``) and the UAVs it collides with on the true states."""
+    _check_record(record, 0)
+    shown = min(record.batch, MAX_FACETS)
+    cols = min(4, shown)
+    rows = math.ceil(shown / cols)
+    fig = _new_figure((3.4 * cols, 3.2 * rows + 0.6))
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    names = agent_names(record)
+    for b, ax in enumerate(axes[:shown]):
+        local, external, goal = _positions(record, b)
+        ax.plot(local[:, 0], local[:, 1], color=LOCAL_COLOR, lw=1.6, label="local UAV")
+        ax.plot(local[0, 0], local[0, 1], "^", color=LOCAL_COLOR, markersize=6)
+        for i, name in enumerate(names):
+            ax.plot(external[:, i, 0], external[:, i, 1], color=_agent_color(i), lw=1.0, label=name)
+            ax.plot(external[0, i, 0], external[0, i, 1], "^", color=_agent_color(i), markersize=5)
+        _mark_destination(ax, goal)
+        hit = [names[i] for i in collided_agents(record, b)]
+        ax.set_title(f"{_scenario_label(record, b)}: " + (f"collides with {', '.join(hit)}" if hit else
+                                                          "no collision"), fontsize=8)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.grid(alpha=0.3)
+    for ax in axes[shown:]:
+        ax.set_visible(False)
+    axes[0].legend(fontsize=6, loc="best")
+    more = f", the first {shown} of {record.batch} scenarios" if shown < record.batch else ""
+    return _finish(fig, f"Trajectories of the batch ({record.batch} scenarios{more})", record, caption)
+
+
+def fig_distances_batch(record: SimulationRecord, caption: str | None = None) -> Figure:
+    """Every scenario's smallest true distance to any external UAV over time (one line per scenario), against
+    the safety radius; the scenarios that collide are named in the title."""
+    _check_record(record, 0)
+    t = _np(record.t)
+    d = _np(record.distance)  # (K, B, N)
+    closest = np.min(np.where(np.isfinite(d), d, np.inf), axis=2)  # (K, B)
+    radius = safety_radius(record)
+    fig = _new_figure((7.0, 4.2))
+    ax = fig.add_subplot()
+    cmap = ["tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:gray", "tab:olive",
+            "tab:cyan", "tab:red"]
+    for b in range(record.batch):
+        label = _scenario_label(record, b) if record.batch <= 10 else None
+        ax.plot(t, closest[:, b], color=cmap[b % len(cmap)], lw=1.0, alpha=0.8, label=label)
+    if radius is not None:
+        ax.axhline(radius, color="black", ls="--", lw=1.2, label=f"safety radius {radius:g} m")
+    ax.set_ylim(bottom=0.0)
+    hit = [b for b in range(record.batch) if collided_agents(record, b)]
+    verdict = (f"{len(hit)} of {record.batch} scenarios collide: " + ", ".join(str(b) for b in hit[:12])
+               + (" ..." if len(hit) > 12 else "")) if hit else f"none of the {record.batch} scenarios collides"
+    ax.set_title(verdict, fontsize=9)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("smallest true distance to an external UAV [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    return _finish(fig, "True distances of the batch", record, caption)
+
+
+BATCH_FIGURES: dict[str, Callable[..., Figure]] = {
+    "fig5_trajectories_batch": fig5_trajectories_batch,
+    "fig_distances_batch": fig_distances_batch,
+}
+
+
 def has_bounds(record: SimulationRecord) -> bool:
     """Whether the run recorded the robust modes' error bounds (``raicbf``, ``rcbf``)."""
     return record.bound_v is not None and bool(torch.isfinite(record.bound_a).any())
@@ -466,6 +564,7 @@ def fig_bounds(record: SimulationRecord, scenario: int = 0, caption: str | None 
         held = float(np.mean(e <= b + 1e-9))
         ax.set_ylabel(label)
         ax.set_yscale("symlog", linthresh=1e-3)
+        _plain_ticks(ax)
         ax.grid(alpha=0.3)
         ax.set_title(f"bound holds in {100 * held:.2f}% of the recorded samples", fontsize=9)
     axes[0].legend(fontsize=6, ncol=2, loc="upper right")
@@ -543,11 +642,31 @@ def fig11_comparison(
     return fig
 
 
+PNG_COMPRESS_LEVEL = 1
+"""zlib level of the PNG files: the fastest, files within a few per cent of the default level's size."""
+
+
+def png_bytes(fig: Figure, dpi: int = DPI) -> bytes:
+    """``fig`` as PNG bytes (RGB): drawn once on its Agg canvas, the layout included, then encoded.
+
+    The same pixels as ``fig.savefig(..., format="png")``, which draws the figure twice (once to lay it out,
+    once to render) and compresses harder."""
+    from PIL import Image
+
+    fig.set_dpi(dpi)
+    canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else FigureCanvasAgg(fig)
+    canvas.draw()
+    buffer = io.BytesIO()
+    Image.fromarray(np.asarray(canvas.buffer_rgba())[..., :3]).save(buffer, format="png",
+                                                                     compress_level=PNG_COMPRESS_LEVEL)
+    return buffer.getvalue()
+
+
 def save_figure(fig: Figure, path: str | Path, dpi: int = DPI) -> Path:
-    """Write ``fig`` as a PNG at ``path`` (parent folders created) and return the path."""
+    """Write ``fig`` as a PNG at ``path`` (parent folders created; :func:`png_bytes`) and return the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi, format="png")
+    path.write_bytes(png_bytes(fig, dpi))
     return path
 
 
@@ -566,11 +685,12 @@ def save_figures(
             a ``fig11_comparison`` entry is accepted and left to :func:`save_comparison`.
 
     Returns:
-        ``{name: path}`` in the order of :data:`FIGURE_NAMES`.
+        ``{name: path}`` in the order of :data:`FIGURE_NAMES` (then ``fig_bounds`` for the robust modes and
+        the batch figures when ``B > 1``).
     """
     _check_record(record, scenario)
     captions = dict(captions or {})
-    unknown = sorted(set(captions) - set(FIGURE_NAMES) - {COMPARISON_NAME, "fig_bounds"})
+    unknown = sorted(set(captions) - set(FIGURE_NAMES) - set(BATCH_FIGURES) - {COMPARISON_NAME, "fig_bounds"})
     if unknown:
         warnings.warn(f"captions for unknown figures {unknown} are ignored; known: {list(FIGURE_NAMES)}",
                       stacklevel=2)
@@ -582,6 +702,9 @@ def save_figures(
     if has_bounds(record):
         paths["fig_bounds"] = save_figure(fig_bounds(record, scenario, caption=captions.get("fig_bounds")),
                                           out_dir / "fig_bounds.png")
+    if record.batch > 1:
+        for name, build in BATCH_FIGURES.items():
+            paths[name] = save_figure(build(record, caption=captions.get(name)), out_dir / f"{name}.png")
     return paths
 
 
