@@ -5,7 +5,6 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-import scipy.signal
 
 from ..exceptions import MeasurementError, NotHurwitzError, ShapeError, UnobservableError
 
@@ -84,6 +83,8 @@ def place_observer_gain(A: np.ndarray, C: np.ndarray, poles: object) -> np.ndarr
     if np.max(poles.real) >= 0:
         raise NotHurwitzError(f"poles {poles.tolist()} must all have negative real part")
     check_observable(C, A)
+    import scipy.signal
+
     result = scipy.signal.place_poles(A.T, C.T, poles)
     return np.asarray(result.gain_matrix.T, dtype=np.float64)
 

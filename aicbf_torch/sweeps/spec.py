@@ -71,7 +71,8 @@ SWEEP_KEYS: dict[str, str] = {
     "sample_seed": "random: the sampler's seed (default 0)",
     "seeds": "a list of seeds; every configuration runs once per seed",
     "skip_invalid": "drop invalid axis combinations with a warning instead of refusing the file (default false)",
-    "tensorboard": "write TensorBoard scalars + hparams per run under DIR/tb/<run_id> (default true)",
+    "tensorboard": "write TensorBoard scalars + hparams per run under DIR/tb/<settings, e.g. alpha=0.5,seed=0> "
+                   "(default true)",
     "checkpoints": "save every trained observer bank to DIR/checkpoints/<run_id>.safetensors (default false)",
     "converge_threshold": "estimation error below which a run counts as converged (default 0.1)",
     "converge_on": '"position" (default) or "full_state": the error time_to_converge uses',

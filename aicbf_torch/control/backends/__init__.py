@@ -15,16 +15,17 @@ any qpsolvers name  ``qpsolvers.solve_problem(..., solver=name)`` one problem at
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Mapping
-from typing import Any
-
-import qpsolvers
+from typing import TYPE_CHECKING, Any
 
 from ...exceptions import UnknownNameError
 from .base import QPBackend
 from .piqp_dense import PiqpDenseBackend
-from .qpsolvers_generic import QpsolversBackend
 from .torch_batched import TorchBatchedBackend
+
+if TYPE_CHECKING:
+    from .qpsolvers_generic import QpsolversBackend
 
 TORCH_SOLVERS = ("torch_batched", "auto")
 """Solver names beyond qpsolvers' backends: the batched interior point in torch and ``auto``
@@ -35,7 +36,14 @@ AUTO_BATCH_THRESHOLD = 128
 
 
 def check_solver(name: str) -> str:
-    """``name`` if it is an installed qpsolvers backend or a torch solver, else :class:`UnknownNameError`."""
+    """``name`` if it is an installed qpsolvers backend or a torch solver, else :class:`UnknownNameError`.
+
+    PIQP (the default) and the torch solvers are checked without importing qpsolvers (which imports every
+    backend it finds, jax included)."""
+    if name in TORCH_SOLVERS or (name == "piqp" and importlib.util.find_spec("piqp") is not None):
+        return name
+    import qpsolvers
+
     available = list(qpsolvers.available_solvers)
     if name not in available and name not in TORCH_SOLVERS:
         raise UnknownNameError(
@@ -49,9 +57,19 @@ def make_backend(name: str, options: Mapping[str, Any]) -> QPBackend:
     """The backend for solver ``name`` (not ``auto``) with the backend's settings ``options``."""
     if name == "torch_batched":
         return TorchBatchedBackend()
-    if name == "piqp" and "piqp" in qpsolvers.dense_solvers:
+    if name == "piqp" and importlib.util.find_spec("piqp") is not None:
         return PiqpDenseBackend(options)
+    from .qpsolvers_generic import QpsolversBackend
+
     return QpsolversBackend(check_solver(name), options)
+
+
+def __getattr__(name: str) -> Any:
+    if name == "QpsolversBackend":
+        from .qpsolvers_generic import QpsolversBackend
+
+        return QpsolversBackend
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 __all__ = [
