@@ -222,6 +222,68 @@ def _stages(cfg: ScenarioConfig, repeats: int, breakdown: bool = False, **parts:
     return out
 
 
+def plant_call_stages(cfg: ScenarioConfig, repeats: int = 300) -> dict[str, Any]:
+    """Per-call cost of one integration step (the :class:`~aicbf_torch.sim.step.Plant` half) at ``cfg``'s
+    shapes, called four ways: eager, ``torch.compile``, an AOTInductor package (``torch.export`` +
+    ``aoti_compile_and_package``) called as a module, and the package's loader ``run`` on a flat list. The
+    weights enter as inputs (``functional_call``), as they change every step. A stage that cannot be built
+    here (e.g. no C++ compiler for AOTInductor) reports why instead of a time."""
+    import tempfile
+
+    from torch import nn
+
+    from .sim.step import Plant
+
+    sim = closed_loop.build_simulation(cfg)
+    plant = Plant(sim.local, sim.external, sim.bank, cfg.integrator, cfg.dt)
+    names = [k for k, _ in plant.named_parameters()]
+    buffers = dict(plant.named_buffers())
+
+    class WeightsAsInputs(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.plant = plant
+
+        def forward(self, weights: list[torch.Tensor], *args: torch.Tensor) -> tuple[torch.Tensor, ...]:
+            return torch.func.functional_call(self.plant, {**dict(zip(names, weights, strict=True)), **buffers}, args)
+
+    x, z, zhat = sim.x0.clone(), sim.z0.clone(), sim.bank.zhat.clone()
+    t = torch.zeros((), dtype=x.dtype, device=x.device)
+    u = x.new_zeros(x.shape[0], sim.local.input_dim)
+    args = ([p.detach() for _, p in plant.named_parameters()], x, z, zhat, u, t, sim.external(z, t),
+            sim.bank.rates(zhat, z @ sim.bank.C.T))
+    pure = WeightsAsInputs()
+    out: dict[str, Any] = {"shapes": f"B={x.shape[0]}, N={z.shape[1]}"}
+
+    def per_call(fn: Any, *call_args: Any) -> float:
+        fn(*call_args)
+        started = time.perf_counter()
+        for _ in range(repeats):
+            fn(*call_args)
+        return 1e6 * (time.perf_counter() - started) / repeats
+
+    with torch.no_grad():
+        reference = pure(*args)
+        out["eager_us"] = per_call(pure, *args)
+        out["compiled_us"] = per_call(torch.compile(pure, dynamic=False, fullgraph=True), *args)
+        try:
+            started = time.perf_counter()
+            program = torch.export.export(pure, args, strict=False)
+            folder = tempfile.mkdtemp(prefix="aicbf-aoti-")
+            path = torch._inductor.aoti_compile_and_package(program, package_path=os.path.join(folder, "plant.pt2"))
+            out["aoti_build_s"] = time.perf_counter() - started
+            loaded = torch._inductor.aoti_load_package(path)
+            got = loaded(*args)
+            diffs = [float((a - b).abs().max()) for a, b in zip(got, reference, strict=True)]
+            out["aoti_max_abs_difference"] = max(diffs)
+            out["aoti_package_us"] = per_call(loaded, *args)
+            flat = [*args[0], *args[1:]]
+            out["aoti_loader_run_us"] = per_call(loaded.loader.run, flat)
+        except Exception as exc:  # noqa: BLE001 - a stage this machine cannot build is reported, not fatal
+            out["aoti_error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+    return out
+
+
 def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0, peer: bool = True) -> dict[str, Any]:
     """Run every measurement (see the module docstring); ``quick`` and ``scale`` shorten the runs; ``peer``
     runs the JAX peer when it is installed."""
@@ -263,6 +325,7 @@ def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0, 
         fb_cfg = base.replace(T=steps(200) * dt)
         out["function_barrier"] = _stages(fb_cfg, repeats, barrier=_function_barrier(fb_cfg))
         out["shipped_same_length"] = _stages(fb_cfg, repeats)
+        out["plant_call"] = plant_call_stages(cfg1)
         out["numpy_cvxpy_reference"] = _reference(get_scenario("paper"), steps(100), repeats)
     out["jax_peer"] = _peer(quick, repeats) if peer else {"skipped": "--no-peer"}
     jax = out["jax_peer"]
@@ -317,6 +380,12 @@ def _format(result: dict[str, Any]) -> str:
         parts = result["b1"][key].get("breakdown_us", {})
         lines.append(f"  {label} breakdown: " + ", ".join(f"{k} {v:.0f}" for k, v in parts.items()) + " (us)")
     lines.append(f"  bare PIQP {result['bare_piqp_us']:.1f} us/QP")
+    pc = result.get("plant_call")
+    if pc:
+        aoti = (f"AOTInductor package {pc['aoti_package_us']:.0f}, loader run {pc['aoti_loader_run_us']:.0f} "
+                f"(build {pc['aoti_build_s']:.0f} s)" if "aoti_package_us" in pc else pc.get("aoti_error", ""))
+        lines.append(f"  plant half per call: eager {pc['eager_us']:.0f}, compiled {pc['compiled_us']:.0f}, "
+                     f"{aoti} (us)")
     lines.append(stage("B=1024 per scenario-step", result["b1024"], unit=1024))
     lines.append(stage("N=64, B=1 per step", result["n64"]))
     lines.append(stage("MLP observer per step", result["mlp"]))
