@@ -377,7 +377,7 @@ FILE_CASES = {
 @pytest.mark.parametrize("command", ["train-observer", "claims"])
 def test_bad_output_files_are_refused_before_the_work(command, case, tmp_path, monkeypatch, capsys, no_simulation):
     make, message = FILE_CASES[case]
-    monkeypatch.setattr("aicbf_torch.checkpoints.train_observer", lambda *a, **k: pytest.fail("trained"))
+    monkeypatch.setattr("aicbf_torch.training.train_observer", lambda *a, **k: pytest.fail("trained"))
     monkeypatch.setattr("aicbf_torch.claims.run_all", lambda: pytest.fail("claims ran"))
     target = str(make(tmp_path))
     argv = (["train-observer", "paper", "--T", "0.05", "--quiet", "--out", target] if command == "train-observer"
