@@ -54,11 +54,13 @@ class PolicyOutcome:
     tight: torch.Tensor
 
 
-def solved(problem: QPProblem, z: torch.Tensor, feasibility_tol: float) -> torch.Tensor:
-    """``(B,)`` bool: ``z`` ``(B, nv)`` is finite and meets every row to ``feasibility_tol * (1 + max |h|)``."""
+def solved(problem: QPProblem, z: torch.Tensor, feasibility_tol: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(ok (B,), violation (B, R))``: ``z`` ``(B, nv)`` is finite and meets every row to
+    ``feasibility_tol * (1 + max |h|)``; ``violation`` is ``G z - h`` (NaN entries of ``z`` read as 0)."""
     finite = torch.isfinite(z).all(-1)
     scale = feasibility_tol * (1.0 + problem.h.abs().amax(-1))
-    return finite & (problem.violation(z.nan_to_num()).amax(-1) <= scale)
+    violation = problem.violation(z.nan_to_num())
+    return finite & (violation.amax(-1) <= scale), violation
 
 
 def solve_with_policy(
@@ -91,13 +93,14 @@ def solve_with_policy(
     nv = m + 1
     if skip is None:
         z = backend.solve(problem)  # (B, nv)
-        ok = solved(problem, z, feasibility_tol)
+        ok, violation = solved(problem, z, feasibility_tol)
     else:
         z = problem.q.new_full((B, nv), torch.nan)
         todo = (~skip).nonzero().squeeze(-1)
         if todo.numel():
             z[todo] = backend.solve(problem.select(todo))
-        ok = solved(problem, z, feasibility_tol) & ~skip
+        ok, violation = solved(problem, z, feasibility_tol)
+        ok = ok & ~skip
     status = torch.where(ok, int(QPStatus.OPTIMAL), int(QPStatus.CBF_RELAXED))
     slack = problem.q.new_zeros(B, N)
     if not bool(ok.all()):
@@ -107,7 +110,7 @@ def solve_with_policy(
         if N and idx.numel():
             relaxed = with_slack(problem.select(idx), slack_weight)
             zr = backend.solve(relaxed)  # (F, nv + N)
-            ok_r = solved(relaxed, zr, feasibility_tol)
+            ok_r, _ = solved(relaxed, zr, feasibility_tol)
             good = idx[ok_r]
             z[good] = zr[ok_r, :nv]
             slack[good] = zr[ok_r, nv:].clamp(min=0.0)
@@ -126,7 +129,8 @@ def solve_with_policy(
             viol = problem.select(where).violation(at_fallback)  # (F, R)
             z[where] = torch.cat([fb[where], viol[:, N : N + 1].clamp(min=0.0)], dim=1)
             slack[where] = viol[:, :N].clamp(min=0.0)
-    resid = -problem.violation(z)  # (B, R) >= 0 where met
+        violation = problem.violation(z)  # z changed where the policy went past the hard problem
+    resid = -violation  # (B, R) >= 0 where met
     resid[:, :N] += slack
     tight = resid <= active_tol * (1.0 + problem.h.abs())
     return PolicyOutcome(z, slack, status, tight)

@@ -72,7 +72,9 @@ def assemble(
     """
     B, N, m = Lg_h.shape
     f64 = dict(dtype=torch.float64, device=u_nom.device)
-    lg, cd, lgv, cld, un = (t.detach().to(**f64) for t in (Lg_h, cbf_drift, Lg_V, clf_drift, u_nom))
+    lg, cd, lgv, cld, un = (
+        (t.detach() if t.requires_grad else t).to(**f64) for t in (Lg_h, cbf_drift, Lg_V, clf_drift, u_nom)
+    )
     nb = h_box.shape[0]
     G = torch.cat(
         [
