@@ -151,6 +151,10 @@ class ScenarioConfig:
             raise ConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         _check_device_name(self.device)
         self._check_local_state()
+        self._check_external()
+
+    def _check_external(self) -> None:
+        """At least one external agent, with one goal each (a swarm config allows none)."""
         n = len(self.external.z0)
         if n == 0 or len(self.external.goals) != n:
             raise ConfigError(

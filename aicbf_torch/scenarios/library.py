@@ -17,6 +17,7 @@ from ..laws.config import LawConfig
 from ..observers.config import FULL_STATE_C, POSITIONS_C, ObserverConfig
 from ..registry import Registry
 from .config import ExternalConfig, ScenarioConfig
+from .swarm import SWARM_FAMILIES, swarm_family_of, swarm_scenario
 
 SCENARIOS: Registry[Callable[[], ScenarioConfig]] = Registry("scenario")
 
@@ -155,7 +156,11 @@ FAMILIES = ("random", "maneuver")
 
 
 def family_of(name: str) -> tuple[str, int, bool] | None:
-    """``(family, n_agents, full_output)`` of a family scenario name, or ``None`` for a fixed scenario."""
+    """``(family, n_agents, full_output)`` of a family scenario name, or ``None`` for a fixed scenario; for a
+    swarm family (``swarm-circle-M`` etc.) ``n_agents`` is the number M of controlled agents."""
+    swarm = swarm_family_of(name)
+    if swarm is not None:
+        return swarm
     base, _, suffix = name.partition("/")
     if suffix not in ("", "full-output"):
         return None
@@ -195,12 +200,16 @@ def get_scenario(name: str, /, **overrides: object) -> ScenarioConfig:
         seed = overrides.pop("seed", 0)
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
-        cfg = random_scenario(n_agents, seed=seed, full_output=full_output, maneuver=kind == "maneuver")
+        if kind in SWARM_FAMILIES:
+            cfg = swarm_scenario(kind, n_agents, seed=seed, full_output=full_output)
+        else:
+            cfg = random_scenario(n_agents, seed=seed, full_output=full_output, maneuver=kind == "maneuver")
     elif name in SCENARIOS:
         cfg = SCENARIOS.get(name)()
     else:
         raise UnknownNameError(
             f"unknown scenario {name!r}; valid scenarios: {', '.join(SCENARIOS.names())}, "
-            "and random-N[/full-output], maneuver-N[/full-output] for N random external UAVs"
+            "and random-N[/full-output], maneuver-N[/full-output] for N random external UAVs, "
+            "swarm-circle-M, swarm-crossing-M, swarm-random-M[/full-output] for M controlled UAVs"
         )
     return cfg.with_overrides(overrides) if overrides else cfg
