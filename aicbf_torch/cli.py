@@ -14,6 +14,7 @@ from .exceptions import AicbfError, ConfigError
 from .outputs import Owner, check_output_file, output_path, prepare_output_dir
 from .scenarios import SCENARIOS, get_scenario, parse_value
 from .scenarios.config import MODES, ScenarioConfig
+from .scenarios.swarm import SwarmConfig
 
 
 def report_error(problem: BaseException | str) -> int:
@@ -79,6 +80,9 @@ def cmd_list(args: argparse.Namespace) -> int:
         print(f"{name:28s} {SCENARIOS.get(name)().description}")
     print(f"{'random-N[/full-output]':28s} N external UAVs with seeded random starts and goals (--seed S)")
     print(f"{'maneuver-N[/full-output]':28s} the same with seeded time-varying maneuvers (--seed S)")
+    print(f"{'swarm-circle-M[/full-output]':31s} M controlled UAVs on a circle swap to the antipodal points (--seed S)")
+    print(f"{'swarm-crossing-M[/full-output]':31s} M controlled UAVs in two flows crossing at right angles (--seed S)")
+    print(f"{'swarm-random-M[/full-output]':31s} M controlled UAVs with random starts and goals (--seed S)")
     return 0
 
 
@@ -113,6 +117,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .resources import check_resources
 
     cfg = _config(args)
+    if isinstance(cfg, SwarmConfig):
+        from .swarm_experiment import cmd_run_swarm
+
+        return cmd_run_swarm(args, cfg)
+    if args.animate:
+        raise ConfigError("--animate draws swarm runs (swarm-circle-M, swarm-crossing-M, swarm-random-M); "
+                          "drop it for a single-agent scenario")
     check_resources(cfg)
     out = prepare_output_dir(_default_out(args.scenario, cfg.mode) if args.out is None else args.out,
                              overwrite=args.overwrite)
@@ -344,6 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--mode", choices=MODES, help="barrier mode: none, cbf, aicbf (Fig. 11), oracle, raicbf, rcbf")
     run.add_argument("--batch", type=int, help="run B copies of the scenario in one batched computation")
     run.add_argument("--observer-checkpoint", type=Path, help="warm-start the observers from this checkpoint")
+    run.add_argument("--animate", action="store_true", help="swarm scenarios: also write swarm.gif, the true agents "
+                     "with every other agent's estimates of them")
     run.set_defaults(func=cmd_run)
 
     compare = sub.add_parser("compare", help="run none, cbf, aicbf, raicbf and oracle; draw the Fig. 11 comparison")

@@ -71,7 +71,12 @@ def run_experiment(
     tensorboard: bool = True,
     progress: bool = False,
 ) -> SimulationResult:
-    """Run ``config``; with ``out_dir``, write ``summary.json``, PNG figures and ``tb/`` events there."""
+    """Run ``config``; with ``out_dir``, write ``summary.json``, PNG figures and ``tb/`` events there (a swarm
+    scenario runs through :func:`aicbf_torch.swarm_experiment.run_swarm_experiment` and returns its result)."""
+    if getattr(config, "swarm", None) is not None:
+        from .swarm_experiment import run_swarm_experiment
+
+        return run_swarm_experiment(config, out_dir, figures=figures, tensorboard=tensorboard, progress=progress)
     result = simulate(config, network=network, barrier=barrier, bank=bank, progress=progress)
     if out_dir is None:
         return result

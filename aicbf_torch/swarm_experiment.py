@@ -1,0 +1,75 @@
+"""One call from a swarm scenario to its outputs: summary.json, the snapshot figure, a GIF, TensorBoard scalars."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .experiment import write_json
+from .scenarios.swarm import SwarmConfig
+from .sim.swarm import SwarmResult, simulate_swarm
+
+SUMMARY_KEYS = ("scenario", "mode", "n_agents", "pair_collisions", "collision_names", "min_pair_distance",
+                "reached_goal", "agents_at_goal", "time_to_goal", "deadlock", "deadlocked_agents", "qp_failures",
+                "cbf_relaxed_steps", "wall_time_s")
+"""The summary keys ``aicbf run`` prints for a swarm."""
+
+
+def swarm_summary_document(result: SwarmResult) -> dict:
+    """The ``summary.json`` content: scenario 0's summary, every scenario's under ``batch`` when B > 1."""
+    doc = dict(result.summary)
+    if len(result.summaries) > 1:
+        doc["batch"] = result.summaries
+    doc["config"] = result.config.to_dict()
+    return doc
+
+
+def run_swarm_experiment(config: SwarmConfig, out_dir: str | Path | None = None, *, figures: bool = True,
+                         tensorboard: bool = True, animate: bool = False, progress: bool = False) -> SwarmResult:
+    """Run a swarm; with ``out_dir`` write ``summary.json``, ``swarm_snapshots.png``, ``swarm.gif`` (``animate``)
+    and ``tb/`` scalars there."""
+    result = simulate_swarm(config, record_estimates=animate, progress=progress)
+    if out_dir is None:
+        return result
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if figures or animate:
+        from .logging.swarm_figures import save_swarm_animation, save_swarm_snapshots
+
+        if figures:
+            save_swarm_snapshots(result.record, out / "swarm_snapshots.png")
+        if animate:
+            save_swarm_animation(result.record, out / "swarm.gif")
+    if tensorboard:
+        from .logging.swarm_figures import write_swarm_tensorboard
+
+        write_swarm_tensorboard(result.record, out / "tb")
+    write_json(out / "summary.json", swarm_summary_document(result))
+    return result
+
+
+def print_swarm_summary(summary: dict) -> None:
+    print(json.dumps({k: summary[k] for k in SUMMARY_KEYS}, indent=2))
+
+
+
+
+def cmd_run_swarm(args, cfg: SwarmConfig) -> int:
+    """``aicbf run`` of a swarm scenario (the command line's ``args``; ``cfg`` built from them)."""
+    from .outputs import prepare_output_dir
+    from .resources import check_device
+
+    check_device(cfg)
+    default = Path("runs") / args.scenario.replace("/", "_") / cfg.mode
+    out = prepare_output_dir(default if args.out is None else args.out, overwrite=args.overwrite)
+    animate = bool(getattr(args, "animate", False))
+    result = run_swarm_experiment(cfg, out, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
+                                  animate=animate, progress=not args.quiet)
+    print_swarm_summary(result.summary)
+    wrote = ["summary.json"] + ([] if args.no_figures else ["swarm_snapshots.png"]) + (["swarm.gif"] if animate else [])
+    events = "" if args.no_tensorboard else f", TensorBoard events in {out}/tb"
+    print(f"wrote {out}/" + f", {out}/".join(wrote) + events)
+    return 0
+
+
+__all__ = ["cmd_run_swarm", "print_swarm_summary", "run_swarm_experiment", "swarm_summary_document"]
