@@ -251,8 +251,8 @@ def _montecarlo_preflight(args: argparse.Namespace, seeds: list[int], modes: lis
     from .scenarios import family_of
 
     if family_of(args.family) is None:
-        raise ConfigError(f"{args.family!r} is not a seeded family; use random, random-N, maneuver or maneuver-N "
-                          "(each also /full-output)")
+        raise ConfigError(f"{args.family!r} is not a seeded family; use random, random-N, maneuver or maneuver-N, "
+                          "or swarm-circle-M, swarm-crossing-M, swarm-random-M (each also /full-output)")
     reserved = sorted(set(overrides) & set(RESERVED))
     if reserved:
         raise ConfigError(f"setting(s) {reserved} are set by the Monte Carlo itself; use --seeds, --modes and --T")

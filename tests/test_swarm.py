@@ -123,3 +123,47 @@ def test_batched_distinct_swarms_match_single_runs() -> None:
         single = simulate_swarm(configs[1])
     torch.testing.assert_close(batched.record.x[:, 1], single.record.x[:, 0], rtol=0, atol=1e-9)
     assert batched.summaries[1]["seed"] == 1
+
+
+def test_swarm_montecarlo_rows_and_tables(tmp_path) -> None:
+    from aicbf_torch.montecarlo import run_montecarlo, write_reports
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rows = run_montecarlo("swarm-crossing-4", [0, 1], ["none", "raicbf"], tmp_path, T=2.0, record_every=5)
+        direct = simulate_swarm(get_scenario("swarm-crossing-4", seed=1, mode="none", T=2.0, record_every=5,
+                                             **{"controller.on_nonfinite": "fallback"}))
+    assert len(rows) == 4
+    row = next(r for r in rows if r["mode"] == "none" and r["seed"] == 1)
+    assert row["metrics"]["collisions"] == direct.summary["collisions"]
+    assert row["metrics"]["min_pair_distance"] == pytest.approx(direct.summary["min_pair_distance"], abs=1e-9)
+    doc = write_reports(rows, ["none", "raicbf"], tmp_path, "swarm-crossing-4", "aicbf montecarlo swarm-crossing-4")
+    assert doc["kind"] == "swarm" and doc["modes"]["none"]["scenarios"] == 2
+    assert doc["modes"]["none"]["colliding_pairs"] == sum(r["metrics"]["pair_collisions"] for r in rows
+                                                          if r["mode"] == "none")
+    text = (tmp_path / "montecarlo.md").read_text()
+    assert "colliding pairs" in text and "| raicbf | 2 |" in text
+    assert (tmp_path / "montecarlo.png").stat().st_size > 0
+
+
+def test_aicbf_run_of_a_swarm_writes_summary_figure_and_animation(tmp_path) -> None:
+    import json
+
+    from aicbf_torch.cli import main
+
+    out = tmp_path / "run"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        code = main(["run", "swarm-circle-3", "--mode", "aicbf", "--T", "0.6", "--out", str(out), "--animate",
+                     "--quiet"])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_agents"] == 3 and summary["config"]["swarm"]["sharing"] == "none"
+    assert isinstance(summary["min_pair_distance"], float)
+    from PIL import Image
+
+    with Image.open(out / "swarm.gif") as gif:
+        assert gif.n_frames > 5
+    assert (out / "swarm_snapshots.png").stat().st_size > 0
+    assert any((out / "tb").iterdir())
+    assert main(["run", "paper", "--T", "0.1", "--out", str(tmp_path / "p"), "--animate"]) == 2  # swarms only

@@ -67,6 +67,10 @@ def _validity(a: dict) -> str:
 
 def markdown(doc: dict, title: str, command: str) -> str:
     """The Monte Carlo table as markdown (one row per mode)."""
+    if doc.get("kind") == "swarm":
+        from .swarm import swarm_markdown
+
+        return swarm_markdown(doc, title, command)
     lines = [f"### {title}", "", f"`{command}`", "",
              "Bound validity: the fraction of steps where the error bound a mode's rows rely on held on the true "
              "states (the margin for `aicbf`, the velocity and acceleration bounds for `raicbf` and `rcbf`; "
@@ -135,7 +139,9 @@ def write_reports(rows: list[dict], modes: list[str], out_dir: str | Path, title
     from ..atomic import atomic_write_bytes
 
     out = Path(out_dir)
-    doc = summarise(rows, modes)
+    from .swarm import is_swarm_family, summarise_swarm
+
+    doc = summarise_swarm(rows, modes) if is_swarm_family(title) else summarise(rows, modes)
     doc["family"] = title
     doc["command"] = command
     atomic_write_bytes(out / "montecarlo.json", (dumps(doc, indent=2) + "\n").encode())

@@ -71,6 +71,10 @@ def parse_seeds(text: str) -> list[int]:
 
 def run_chunk(chunk: Chunk) -> list[dict]:
     """Run one chunk (in any process) and return its result rows."""
+    from .swarm import is_swarm_family, run_swarm_chunk
+
+    if is_swarm_family(chunk.family):
+        return run_swarm_chunk(chunk)
     import torch
 
     from ..scenarios import get_scenario
@@ -204,7 +208,8 @@ def run_montecarlo(
     (seed, mode), including rows a previous run of the same settings wrote there (resumed, not rerun).
 
     Args:
-        family: a seeded family (``random``, ``random-N``, ``maneuver``, each also ``/full-output``).
+        family: a seeded family (``random``, ``random-N``, ``maneuver``, the swarm families ``swarm-circle-M``,
+            ``swarm-crossing-M``, ``swarm-random-M``; each also ``/full-output``).
         seeds: the seeds to run.
         modes: the modes to run each seed in (from :data:`aicbf_torch.scenarios.MODES`).
         T: the duration of every run [s].
@@ -221,8 +226,8 @@ def run_montecarlo(
     modes = list(dict.fromkeys(modes))
 
     if family_of(family) is None:
-        raise ConfigError(f"{family!r} is not a seeded family; use random, random-N, maneuver or maneuver-N "
-                          "(each also /full-output)")
+        raise ConfigError(f"{family!r} is not a seeded family; use random, random-N, maneuver or maneuver-N, or "
+                          "swarm-circle-M, swarm-crossing-M, swarm-random-M (each also /full-output)")
     unknown = [m for m in modes if m not in MODES]
     if unknown or not modes:
         raise ConfigError(f"unknown mode(s) {unknown}; valid modes: {', '.join(MODES)}")
