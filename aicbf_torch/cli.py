@@ -146,6 +146,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from .resources import check_resources
 
     cfg = _config(args)
+    if isinstance(cfg, SwarmConfig):
+        from .swarm_experiment import cmd_compare_swarm
+
+        return cmd_compare_swarm(args, cfg)
     check_resources(cfg)
     out = prepare_output_dir(_default_out(args.scenario, "compare") if args.out is None else args.out,
                              overwrite=args.overwrite)

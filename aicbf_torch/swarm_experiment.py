@@ -72,4 +72,28 @@ def cmd_run_swarm(args, cfg: SwarmConfig) -> int:
     return 0
 
 
-__all__ = ["cmd_run_swarm", "print_swarm_summary", "run_swarm_experiment", "swarm_summary_document"]
+def cmd_compare_swarm(args, cfg: SwarmConfig) -> int:
+    """``aicbf compare`` of a swarm scenario: every mode of :data:`~aicbf_torch.experiment.COMPARE_MODES` into
+    ``OUT/MODE`` and ``OUT/comparison.json`` (each mode's summary)."""
+    from .experiment import COMPARE_MODES
+    from .outputs import prepare_output_dir
+    from .resources import check_device
+
+    check_device(cfg)
+    default = Path("runs") / args.scenario.replace("/", "_") / "compare"
+    out = prepare_output_dir(default if args.out is None else args.out, overwrite=args.overwrite)
+    summaries = {}
+    for mode in COMPARE_MODES:
+        result = run_swarm_experiment(cfg.replace(mode=mode), out / mode, figures=not args.no_figures,
+                                      tensorboard=not args.no_tensorboard, progress=not args.quiet)
+        s = summaries[mode] = result.summary
+        distance = s["min_pair_distance"]
+        print(f"{mode:6s} colliding_pairs={s['pair_collisions']} min_pair_distance="
+              f"{'-' if distance is None else f'{distance:.3f}'} agents_at_goal={s['agents_at_goal']}/{s['n_agents']}")
+    write_json(out / "comparison.json", summaries)
+    print(f"wrote {out}/comparison.json and one folder per mode")
+    return 0
+
+
+__all__ = ["cmd_compare_swarm", "cmd_run_swarm", "print_swarm_summary", "run_swarm_experiment",
+           "swarm_summary_document"]

@@ -167,3 +167,8 @@ def test_aicbf_run_of_a_swarm_writes_summary_figure_and_animation(tmp_path) -> N
     assert (out / "swarm_snapshots.png").stat().st_size > 0
     assert any((out / "tb").iterdir())
     assert main(["run", "paper", "--T", "0.1", "--out", str(tmp_path / "p"), "--animate"]) == 2  # swarms only
+
+
+def test_single_agent_entry_points_refuse_a_swarm() -> None:
+    with pytest.raises(ConfigError, match="simulate_swarm"):
+        simulate(get_scenario("swarm-circle-3", T=0.1))

@@ -114,6 +114,9 @@ def build_simulation(
         scenarios: a batch of distinct scenarios (see :func:`batch_scenarios`), one per batch entry,
             that differ from ``config`` only in their geometry and external dynamics (checked).
     """
+    if getattr(config, "swarm", None) is not None:
+        raise ConfigError(f"scenario {config.name!r} is a swarm of controlled agents; run it with "
+                          "aicbf_torch.sim.swarm.simulate_swarm (aicbf run, aicbf compare, aicbf montecarlo)")
     if scenarios is not None:
         batch_scenarios([config.replace(batch=1), *scenarios])  # the settings must agree with config's
         config = batch_scenarios(scenarios)
