@@ -35,6 +35,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
@@ -49,10 +50,12 @@ from ..dynamics.external import ExternalUAVs
 from ..dynamics.local import LOCAL_MODELS
 from ..exceptions import ConfigError
 from ..resources import check_device
-from ..scenarios.swarm import SwarmConfig
 from .closed_loop import ControlStep, Simulation, control_step, prepare
 from .integrators import INTEGRATORS
 from .swarm_metrics import SwarmMetrics, SwarmRecord
+
+if TYPE_CHECKING:
+    from ..scenarios.swarm import SwarmConfig
 
 _EXTERNAL_GAINS = ("kp", "kv", "drag", "swirl", "maneuver_amp", "maneuver_freq", "maneuver_phase")
 _PER_SCENARIO_KEYS = ("name", "description", "seed", "x0", "x_goal", "swarm", "external", "T")
@@ -198,7 +201,7 @@ def batch_swarms(scenarios: Sequence[SwarmConfig]) -> SwarmConfig:
     first = scenarios[0]
     ref = {k: v for k, v in first.to_dict().items() if k not in _PER_SCENARIO_KEYS}
     for s in scenarios:
-        if not isinstance(s, SwarmConfig) or s.batch != 1:
+        if getattr(s, "swarm", None) is None or s.batch != 1:
             raise ConfigError(f"scenario {s.name!r} is not a swarm scenario of batch 1; batch swarm scenarios only")
         if (s.n_controlled, s.n_agents) != (first.n_controlled, first.n_agents):
             raise ConfigError(f"scenario {s.name!r} has {s.n_controlled} controlled and {s.n_agents} external agents, "
@@ -218,7 +221,7 @@ def batch_swarms(scenarios: Sequence[SwarmConfig]) -> SwarmConfig:
 
 def build_swarm(config: SwarmConfig, *, scenarios: Sequence[SwarmConfig] | None = None) -> Swarm:
     """Build every part of a swarm run (``config.batch`` copies, or one batch entry per ``scenarios``)."""
-    if not isinstance(config, SwarmConfig):
+    if getattr(config, "swarm", None) is None:
         raise ConfigError(f"scenario {config.name!r} is not a swarm scenario; run it with aicbf_torch.sim.simulate")
     if scenarios is not None:
         batch_swarms([config.replace(batch=1), *scenarios])

@@ -18,12 +18,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
+from typing import TYPE_CHECKING
 
 import torch
 
 from ..barriers.base import Barrier
 from ..control.qp import QPResult, QPStatus
-from ..scenarios.swarm import SwarmConfig
+
+if TYPE_CHECKING:
+    from ..scenarios.swarm import SwarmConfig
 
 OWN_BARRIER_TOL = 1e-6
 """A step counts in ``own_barrier_negative_steps`` when a row's own barrier value is below ``-OWN_BARRIER_TOL``."""
