@@ -109,8 +109,13 @@ def run_experiment(
     :data:`aicbf_torch.logging.tensorboard.FLUSH_EVERY`), so TensorBoard shows a long run as it progresses; a
     batch logs its first :data:`MAX_EVENT_SCENARIOS` scenarios (:func:`event_dirs`). ``report`` receives one
     line per stage (simulate, figures, events) with its compute time; ``summary.json`` keeps them under
-    ``timing_s`` (``build``, ``simulate``, ``figures``, ``events`` [s of compute time]).
+    ``timing_s`` (``build``, ``simulate``, ``figures``, ``events`` [s of compute time]). A swarm scenario runs
+    through :func:`aicbf_torch.swarm_experiment.run_swarm_experiment` and returns its result.
     """
+    if getattr(config, "swarm", None) is not None:
+        from .swarm_experiment import run_swarm_experiment
+
+        return run_swarm_experiment(config, out_dir, figures=figures, tensorboard=tensorboard, progress=progress)
     say = report or (lambda line: None)
     started = time.perf_counter()
     sim = build_simulation(config, network=network, barrier=barrier, bank=bank)
