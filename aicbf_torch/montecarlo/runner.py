@@ -70,16 +70,19 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def run_chunk(chunk: Chunk) -> list[dict]:
-    """Run one chunk (in any process) and return its result rows."""
-    from .swarm import is_swarm_family, run_swarm_chunk
-
-    if is_swarm_family(chunk.family):
-        return run_swarm_chunk(chunk)
+    """Run one chunk (in any process) and return its result rows: the single-agent simulator, or the swarm
+    simulator with the swarm row keys for a swarm family."""
     import torch
 
     from ..scenarios import get_scenario
-    from ..sim.closed_loop import simulate
+    from .swarm import SWARM_ROW_KEYS, is_swarm_family
 
+    if is_swarm_family(chunk.family):
+        from ..sim.swarm import simulate_swarm as run
+        keys = SWARM_ROW_KEYS
+    else:
+        from ..sim.closed_loop import simulate as run
+        keys = ROW_KEYS
     torch.set_num_threads(1)
     overrides = dict(chunk.overrides)
     configs = [get_scenario(chunk.family, seed=s, mode=chunk.mode, T=chunk.T, record_every=chunk.record_every,
@@ -87,7 +90,7 @@ def run_chunk(chunk: Chunk) -> list[dict]:
     started = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        result = simulate(configs[0], scenarios=configs)
+        result = run(configs[0], scenarios=configs)
     wall = time.perf_counter() - started
     notes = sorted({str(w.message).split(";")[0] for w in caught})
     rows = []
@@ -95,7 +98,7 @@ def run_chunk(chunk: Chunk) -> list[dict]:
     for seed, summary in zip(chunk.seeds, result.summaries, strict=True):
         rows.append(dict(run_id=run_id(chunk.family, chunk.T, settings, chunk.mode, seed), family=chunk.family,
                          seed=seed, mode=chunk.mode, T=chunk.T, settings=settings,
-                         metrics={k: summary[k] for k in ROW_KEYS},
+                         metrics={k: summary[k] for k in keys},
                          batch_wall_time_s=wall, batch_size=len(chunk.seeds), warnings=notes))
     return rows
 

@@ -11,8 +11,6 @@ columns (colliding pairs, agents at goal, deadlocks, the time to goal against th
 from __future__ import annotations
 
 import statistics
-import time
-import warnings
 
 from ..scenarios.swarm import swarm_family_of
 from .report import _fmt
@@ -30,31 +28,6 @@ SWARM_ROW_KEYS = (
 
 def is_swarm_family(name: str) -> bool:
     return swarm_family_of(name) is not None
-
-
-def run_swarm_chunk(chunk) -> list[dict]:
-    """Run one :class:`~aicbf_torch.montecarlo.runner.Chunk` of a swarm family (in any process)."""
-    import torch
-
-    from ..scenarios import get_scenario
-    from ..sim.swarm import simulate_swarm
-    from .runner import run_id
-
-    torch.set_num_threads(1)
-    overrides = dict(chunk.overrides)
-    configs = [get_scenario(chunk.family, seed=s, mode=chunk.mode, T=chunk.T, record_every=chunk.record_every,
-                            **overrides) for s in chunk.seeds]
-    started = time.perf_counter()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        result = simulate_swarm(configs[0], scenarios=configs)
-    wall = time.perf_counter() - started
-    notes = sorted({str(w.message).split(";")[0] for w in caught})
-    settings = dict(chunk.overrides)
-    return [dict(run_id=run_id(chunk.family, chunk.T, settings, chunk.mode, seed), family=chunk.family, seed=seed,
-                 mode=chunk.mode, T=chunk.T, settings=settings, metrics={k: summary[k] for k in SWARM_ROW_KEYS},
-                 batch_wall_time_s=wall, batch_size=len(chunk.seeds), warnings=notes)
-            for seed, summary in zip(chunk.seeds, result.summaries, strict=True)]
 
 
 def swarm_aggregate(rows: list[dict]) -> dict:
@@ -130,5 +103,5 @@ def swarm_markdown(doc: dict, title: str, command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["SWARM_ROW_KEYS", "is_swarm_family", "run_swarm_chunk", "summarise_swarm", "swarm_aggregate",
+__all__ = ["SWARM_ROW_KEYS", "is_swarm_family", "summarise_swarm", "swarm_aggregate",
            "swarm_markdown"]

@@ -213,7 +213,6 @@ def batch_scenarios(scenarios: Sequence[ScenarioConfig]) -> ScenarioConfig:
     if not scenarios:
         raise ConfigError("batch_scenarios needs at least one scenario")
     first = scenarios[0]
-    reference = {k: v for k, v in first.to_dict().items() if k not in _PER_SCENARIO_KEYS}
     for s in scenarios:
         if s.batch != 1:
             raise ConfigError(f"scenario {s.name!r} (seed {s.seed}) has batch = {s.batch}; batch distinct "
@@ -221,12 +220,18 @@ def batch_scenarios(scenarios: Sequence[ScenarioConfig]) -> ScenarioConfig:
         if s.n_agents != first.n_agents:
             raise ConfigError(f"scenario {s.name!r} has {s.n_agents} external agents, {first.name!r} has "
                               f"{first.n_agents}; a batch needs the same number in every scenario")
-        other = {k: v for k, v in s.to_dict().items() if k not in _PER_SCENARIO_KEYS}
-        for key in reference:
-            if other[key] != reference[key]:
-                raise ConfigError(f"scenario {s.name!r} (seed {s.seed}) differs from {first.name!r} in {key!r}; "
-                                  "a batch of distinct scenarios may differ only in geometry and external dynamics")
+        key = differing_setting(first, s, _PER_SCENARIO_KEYS)
+        if key is not None:
+            raise ConfigError(f"scenario {s.name!r} (seed {s.seed}) differs from {first.name!r} in {key!r}; "
+                              "a batch of distinct scenarios may differ only in geometry and external dynamics")
     return first.replace(batch=len(scenarios), batch_jitter=0.0)
+
+
+def differing_setting(first: ScenarioConfig, other: ScenarioConfig, per_scenario: Sequence[str]) -> str | None:
+    """The first top-level setting, outside ``per_scenario``, in which ``other`` differs from ``first``
+    (``None`` when they agree): what keeps two scenarios out of one batched run."""
+    ref, got = first.to_dict(), other.to_dict()
+    return next((k for k in ref if k not in per_scenario and got[k] != ref[k]), None)
 
 
 def barrier_values(barrier: Barrier, x: torch.Tensor, z: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:

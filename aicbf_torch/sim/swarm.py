@@ -50,7 +50,7 @@ from ..dynamics.external import ExternalUAVs
 from ..dynamics.local import LOCAL_MODELS
 from ..exceptions import ConfigError
 from ..resources import check_device
-from .closed_loop import ControlStep, Simulation, control_step, prepare
+from .closed_loop import ControlStep, Simulation, control_step, differing_setting, prepare
 from .integrators import INTEGRATORS
 from .swarm_metrics import SwarmMetrics, SwarmRecord
 
@@ -199,18 +199,16 @@ def batch_swarms(scenarios: Sequence[SwarmConfig]) -> SwarmConfig:
     if not scenarios:
         raise ConfigError("batch_swarms needs at least one scenario")
     first = scenarios[0]
-    ref = {k: v for k, v in first.to_dict().items() if k not in _PER_SCENARIO_KEYS}
     for s in scenarios:
         if getattr(s, "swarm", None) is None or s.batch != 1:
             raise ConfigError(f"scenario {s.name!r} is not a swarm scenario of batch 1; batch swarm scenarios only")
         if (s.n_controlled, s.n_agents) != (first.n_controlled, first.n_agents):
             raise ConfigError(f"scenario {s.name!r} has {s.n_controlled} controlled and {s.n_agents} external agents, "
                               f"{first.name!r} {first.n_controlled} and {first.n_agents}; a batch needs the same")
-        other = {k: v for k, v in s.to_dict().items() if k not in _PER_SCENARIO_KEYS}
-        for key in ref:
-            if other[key] != ref[key]:
-                raise ConfigError(f"scenario {s.name!r} (seed {s.seed}) differs from {first.name!r} in {key!r}; "
-                                  "a batch of distinct swarm scenarios may differ only in its geometry")
+        key = differing_setting(first, s, _PER_SCENARIO_KEYS)
+        if key is not None:
+            raise ConfigError(f"scenario {s.name!r} (seed {s.seed}) differs from {first.name!r} in {key!r}; "
+                              "a batch of distinct swarm scenarios may differ only in its geometry")
         other_swarm = {k: v for k, v in s.to_dict()["swarm"].items() if k not in ("starts", "goals")}
         first_swarm = {k: v for k, v in first.to_dict()["swarm"].items() if k not in ("starts", "goals")}
         if other_swarm != first_swarm:
