@@ -253,13 +253,15 @@ def cmd_claims(args: argparse.Namespace) -> int:
 
 
 def cmd_montecarlo(args: argparse.Namespace) -> int:
-    from .montecarlo import parse_seeds, run_montecarlo, write_reports
+    from .montecarlo import default_T, parse_seeds, run_montecarlo, write_reports
 
     seeds = parse_seeds(args.seeds)
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     overrides = _parse_sets(args.set or [])
     if args.device is not None:
         overrides["device"] = args.device
+    if args.T is None:
+        args.T = default_T(args.family)
     _montecarlo_preflight(args, seeds, modes, overrides)
     default = Path("runs") / "montecarlo" / args.family.replace("/", "_")
     out = output_path(default if args.out is None else args.out)
@@ -433,11 +435,12 @@ def build_parser() -> argparse.ArgumentParser:
     claims.set_defaults(func=cmd_claims)
 
     mc = sub.add_parser("montecarlo", help="seeded scenarios of a family in every mode, against the oracle")
-    mc.add_argument("family", help="random, random-N, maneuver, maneuver-N (each also /full-output)")
+    mc.add_argument("family", help="random, random-N, maneuver, maneuver-N, swarm-circle-M, swarm-crossing-M, "
+                    "swarm-random-M (each also /full-output)")
     mc.add_argument("--seeds", default="0:100",
                     help="A:B (A to B-1), A-B (A to B inclusive) or a comma list (default 0:100)")
     mc.add_argument("--modes", default=",".join(MODES), help=f"comma list (default {','.join(MODES)})")
-    mc.add_argument("--T", type=float, default=15.0, help="duration of every run [s] (default 15)")
+    mc.add_argument("--T", type=float, help="duration of every run [s] (default 15; a swarm family's own T)")
     mc.add_argument("--out", help="output folder (default runs/montecarlo/<family>); a folder of the same family, "
                     "--T and --set resumes, another run's is refused unless --overwrite")
     mc.add_argument("--overwrite", action="store_true", help="replace the contents of a non-empty output folder")

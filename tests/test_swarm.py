@@ -104,15 +104,42 @@ def test_swarm_families_are_seeded_and_named() -> None:
         get_scenario("swarm-circle-3", **{"swarm.sharing": "third"})
 
 
-def test_half_sharing_halves_the_rows_against_controlled_neighbours() -> None:
-    cfg = get_scenario("swarm-circle-3", mode="aicbf", T=0.2, **{"swarm.sharing": "half"})
-    swarm = build_swarm(cfg)
-    share = swarm.sim.controller.share
-    assert share.shape == (3, 2) and bool((share == 0.5).all())
+def test_sharing_splits_the_rows_against_controlled_neighbours() -> None:
+    cfg = get_scenario("swarm-circle-3", mode="aicbf", T=0.2)
+    assert cfg.swarm.sharing == "half"
+    for mode in ("aicbf", "raicbf"):  # half the input-free part of every row
+        controller = build_swarm(cfg.replace(mode=mode)).sim.controller
+        assert controller.share.shape == (3, 2) and bool((controller.share == 0.5).all())
+        assert controller.reciprocal is None
+    oracle = build_swarm(cfg.replace(mode="oracle")).sim.controller  # it reads the others' accelerations
+    assert oracle.share is None and oracle.reciprocal is None
+    reciprocal = cfg.replace(swarm=dataclasses.replace(cfg.swarm, sharing="reciprocal"))
+    for mode in ("raicbf", "oracle"):  # the exact split of the position rows
+        controller = build_swarm(reciprocal.replace(mode=mode)).sim.controller
+        assert controller.share is None and controller.reciprocal.shape == (3, 2)
+        assert bool(controller.reciprocal.all())
+    with pytest.raises(ConfigError, match="reciprocal"):
+        build_swarm(reciprocal)  # aicbf's rows are not the position rows
+    none = build_swarm(cfg.replace(mode="raicbf", swarm=dataclasses.replace(cfg.swarm, sharing="none")))
+    assert none.sim.controller.share is None and none.sim.controller.reciprocal is None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = simulate_swarm(cfg)
     assert res.summary["sharing"] == "half"
+
+
+def test_reciprocal_rows_keep_a_small_swarm_apart_and_bring_it_home() -> None:
+    """raicbf and the oracle with the exact reciprocal split on swarm-circle-4 (positions measured): no pair
+    closer than the safety radius on the true states, no relaxed step, every agent at its goal by T."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for mode in ("raicbf", "oracle"):
+            for seed in (0, 1):
+                s = simulate_swarm(get_scenario("swarm-circle-4", mode=mode, seed=seed, T=12.0, dt=0.02,
+                                                **{"swarm.sharing": "reciprocal"})).summary
+                assert s["pair_collisions"] == 0 and s["min_pair_distance"] > 0.5, (mode, seed)
+                assert s["cbf_relaxed_steps"] == 0 and s["qp_failures"] == 0, (mode, seed)
+                assert s["reached_goal"], (mode, seed, s["agent_goal_error"])
 
 
 def test_batched_distinct_swarms_match_single_runs() -> None:
@@ -158,7 +185,7 @@ def test_aicbf_run_of_a_swarm_writes_summary_figure_and_animation(tmp_path) -> N
                      "--quiet"])
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["n_agents"] == 3 and summary["config"]["swarm"]["sharing"] == "none"
+    assert summary["n_agents"] == 3 and summary["config"]["swarm"]["sharing"] == "half"
     assert isinstance(summary["min_pair_distance"], float)
     from PIL import Image
 
@@ -174,15 +201,91 @@ def test_single_agent_entry_points_refuse_a_swarm() -> None:
         simulate(get_scenario("swarm-circle-3", T=0.1))
 
 
-def test_head_on_deadlock_is_detected_and_the_seeded_kick_breaks_it() -> None:
+def test_head_on_deadlock_is_detected_and_the_detour_or_the_seeded_kick_breaks_it() -> None:
     head_on = {"swarm.starts": [[-2.0, 0.0, 0.0, 0.0], [2.0, 0.0, 0.0, 0.0]],
                "swarm.goals": [[2.0, 0.0, 0.0, 0.0], [-2.0, 0.0, 0.0, 0.0]], "swarm.rest_speed": 0.1}
+    off = {**head_on, "swarm.detour_angle": 0.0}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        stuck = simulate_swarm(get_scenario("swarm-circle-2", mode="oracle", T=8.0, dt=0.02, **head_on)).summary
-        kicked = simulate_swarm(get_scenario("swarm-circle-2", mode="oracle", T=8.0, dt=0.02, **head_on,
+        stuck = simulate_swarm(get_scenario("swarm-circle-2", mode="oracle", T=8.0, dt=0.02, **off)).summary
+        kicked = simulate_swarm(get_scenario("swarm-circle-2", mode="oracle", T=8.0, dt=0.02, **off,
                                              **{"swarm.unstick": 1.0})).summary
+        detour = simulate_swarm(get_scenario("swarm-circle-2", mode="raicbf", T=12.0, dt=0.02, **head_on)).summary
     assert stuck["deadlock"] and stuck["deadlocked_agents"] == [0, 1] and stuck["agents_at_goal"] == 0
     assert stuck["pair_collisions"] == 0
     assert not kicked["deadlock"] and kicked["pair_collisions"] == 0
     assert max(kicked["agent_goal_error"]) < min(stuck["agent_goal_error"])  # the kicked agents got past
+    assert not detour["deadlock"] and detour["pair_collisions"] == 0 and detour["reached_goal"]
+
+
+def _pair_psi_rate(local, xi: torch.Tensor, xj: torch.Tensor, ui: torch.Tensor, uj: torch.Tensor, k1: float,
+                   r_min: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The true ``psi = h' + k1 h`` of the pair's position barrier and its time derivative along both agents'
+    dynamics under their inputs (forward-mode autodiff of psi along the joint vector field)."""
+
+    def psi(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        d = a[..., :2] - b[..., :2]
+        dist = torch.linalg.vector_norm(d, dim=-1)
+        return (d * (a[..., 2:] - b[..., 2:])).sum(-1) / dist + k1 * (dist - r_min)
+
+    rates = (local(xi, ui), local(xj, uj))
+    value, rate = torch.func.jvp(psi, (xi, xj), rates)
+    return value, rate
+
+
+@pytest.mark.parametrize("eps_v", [0.0, 0.05])
+def test_reciprocal_robust_rows_make_the_pairs_true_barrier_forward_invariant(eps_v: float) -> None:
+    """Both agents of a pair on the boundary of their own reciprocal row: the pair's true psi' + a(psi) >= 0
+    (= 0 with exact signals), the split's claim, checked against the true derivative of psi."""
+    from aicbf_torch.barriers.class_k import LinearClassK
+    from aicbf_torch.barriers.robust import robust_position_rows
+    from aicbf_torch.dynamics.local import LOCAL_MODELS
+
+    cfg = get_scenario("swarm-circle-2")
+    local = LOCAL_MODELS.get(cfg.local_model)().double()
+    gen = torch.Generator().manual_seed(3)
+    B, k1, k, r_min = 64, 1.3, 0.8, 0.5
+    xi = torch.randn(B, 4, generator=gen, dtype=torch.float64) * 2
+    xj = torch.randn(B, 4, generator=gen, dtype=torch.float64) * 2
+    dev_v = torch.randn(2, B, 2, generator=gen, dtype=torch.float64)
+    dev_v = dev_v / torch.linalg.vector_norm(dev_v, dim=-1, keepdim=True) * eps_v  # |v - vhat| = eps_v
+
+    def boundary_input(x: torch.Tensor, other: torch.Tensor, dv: torch.Tensor) -> torch.Tensor:
+        rows = robust_position_rows(
+            x, local.f(x), local.g(x), local.f_jacobian(x), other[:, None, :2], (other[:, 2:] + dv)[:, None],
+            torch.full((B, 1, 2), 7.0, dtype=torch.float64), torch.full((B, 1), eps_v, dtype=torch.float64),
+            torch.full((B, 1), 9.0, dtype=torch.float64), position_indices=(0, 1), r_min=r_min,
+            alpha1=LinearClassK(k1), class_k=LinearClassK(k), reciprocal=torch.ones(B, 1, dtype=torch.bool))
+        lg, drift = rows.Lg_h[:, 0], rows.drift[:, 0]  # (B, m), (B,)
+        tangent = torch.stack([-lg[:, 1], lg[:, 0]], -1) * torch.randn(B, 1, generator=gen, dtype=torch.float64)
+        return tangent - lg * (drift / (lg * lg).sum(-1))[:, None]  # Lg u + drift = 0
+
+    ui, uj = boundary_input(xi, xj, dev_v[0]), boundary_input(xj, xi, dev_v[1])
+    psi, rate = _pair_psi_rate(local, xi, xj, ui, uj, k1, r_min)
+    assert bool((rate + k * psi >= -1e-9).all())
+    if eps_v == 0.0:
+        torch.testing.assert_close(rate + k * psi, torch.zeros(B, dtype=torch.float64), rtol=0, atol=1e-9)
+    else:
+        assert float((rate + k * psi).min()) > 0.0
+
+
+@pytest.mark.slow
+def test_swarm_montecarlo_on_a_local_ray_gives_the_local_rows(tmp_path) -> None:
+    ray = pytest.importorskip("ray", reason="the Ray backend needs the extra: pip install -e .[ray]")
+    from aicbf_torch.montecarlo import run_montecarlo
+
+    args = ("swarm-circle-3", [0, 1, 2], ["raicbf", "none"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        local = run_montecarlo(*args, tmp_path / "local", T=1.0, workers=2, chunk_size=2)
+        ray.init(num_cpus=2, include_dashboard=False)
+        try:
+            remote = run_montecarlo(*args, tmp_path / "ray", T=1.0, workers=2, chunk_size=2, backend="ray")
+        finally:
+            ray.shutdown()
+
+    def by_run(rows: list[dict]) -> dict:
+        return {(r["mode"], r["seed"]): r["metrics"] for r in rows}
+
+    assert len(local) == len(remote) == 6
+    assert by_run(local) == by_run(remote)

@@ -21,6 +21,17 @@ increasing, ``psi_r <= psi``): the true ``psi >= 0`` is forward invariant and wi
 (given ``psi_r(0) >= 0``). This is the input-to-state-safe / disturbance-observer style of robust
 CBF (Kolathaya and Ames, L-CSS 2019; Alan, Molnar, Das, Ames and Orosz, L-CSS 2023): the
 disturbance enters only through bounded, input-free terms, so the QP keeps its shape.
+
+**Reciprocal pairs.** Against another controlled agent ``j`` no bound on ``a_j`` exists a priori (its
+input is its own QP's). When both agents run these rows, the pair can split ``psi'`` instead, as in the
+multi-robot barrier certificates of Wang, Ames and Egerstedt (IEEE T-RO 2017): with
+``S = curvature + k1 nu . r`` (the same for both agents of the pair) agent ``i`` enforces
+
+    nu . a_i(u_i) + (S_i + a(psi_r,i)) / 2 >= 0,      S_i = curvature bound + k1 (nu . w - eps_v) <= S,
+
+its own acceleration whole and no term of ``a_j``; agent ``j`` enforces the mirrored row (``nu`` and ``r``
+change sign, ``S`` does not). Their sum is ``psi' - S + (S_i + S_j) / 2 + (a(psi_r,i) + a(psi_r,j)) / 2
+>= 0``, hence ``psi' >= -a(psi)``: the pair's true ``psi >= 0`` is forward invariant while both rows hold.
 """
 
 from __future__ import annotations
@@ -47,6 +58,7 @@ def robust_position_rows(
     alpha1: ClassK | None = None,
     class_k: ClassK | None = None,
     norm_eps: float = 1e-9,
+    reciprocal: torch.Tensor | None = None,
 ) -> BarrierRows:
     """Robust rows ``Lg_h u + drift >= 0`` for every (scenario, external agent).
 
@@ -62,6 +74,9 @@ def robust_position_rows(
         eps_a: the acceleration estimates' error bounds ``(B, N)``.
         position_indices: the ``k`` position entries of ``x``.
         alpha1: inner class-K (linear, gain ``k1``); class_k: outer ``a``.
+        reciprocal: ``(B, N)`` bool, the pairs split with another controlled agent that runs the same rows
+            (see the module docstring): their rows hold no term of ``a_hat``, ``eps_a`` and half of the
+            rest but the own acceleration; ``None``: no such pair.
 
     Returns:
         :class:`BarrierRows` with ``h`` (the true-position barrier), ``psi = psi_r`` and the robust
@@ -92,4 +107,12 @@ def robust_position_rows(
     lg = torch.matmul(nu, Jg)  # (B, N, m)
     lF = curv - (nu * a_hat).sum(-1) - eps_a  # (B, N)
     mterm = -k1 * eps_v  # (B, N)
-    return BarrierRows(h, lf, lg, lF, mterm, class_k(psi), psi=psi)
+    ck = class_k(psi)  # (B, N)
+    if reciprocal is not None:
+        own = (nu * Jf.unsqueeze(1)).sum(-1)  # (B, N): nu . J_f f, the own acceleration's drift
+        share = torch.where(reciprocal, 0.5, 1.0).to(psi)  # (B, N)
+        lf = torch.where(reciprocal, own + share * k1 * nu_w, lf)
+        lF = torch.where(reciprocal, share * curv, lF)
+        mterm = share * mterm
+        ck = share * ck
+    return BarrierRows(h, lf, lg, lF, mterm, ck, psi=psi)

@@ -74,7 +74,14 @@ class SafetyController:
             :class:`FunctionBarrier` of relative degree 2 keeps its own ``alpha1`` (default linear,
             gain 1); ``config.hocbf_class_k`` and ``hocbf_gain`` apply to the shipped barriers.
         clf: overrides ``config.clf``.
+
+    Attributes:
+        reciprocal: ``(B, N)`` bool or ``None`` (default): the pairs whose robust rows
+            (:meth:`step_robust`) are split with another controlled agent running the same rows
+            (:func:`~aicbf_torch.barriers.robust.robust_position_rows`).
     """
+
+    reciprocal: torch.Tensor | None = None
 
     def __init__(
         self,
@@ -370,6 +377,7 @@ class SafetyController:
         rows = robust_position_rows(
             x, f, g, jac, s.p, s.v_hat, s.a_hat, s.eps_v, s.eps_a,
             position_indices=cfg.position_indices, r_min=cfg.r_min, alpha1=self.alpha1, class_k=self.class_k,
+            reciprocal=self.reciprocal,
         )
         return self._solve(x, rows, self.clf(x, f, g), u_nom)
 

@@ -193,13 +193,29 @@ def read_results(path: Path) -> list[dict]:
     return read_rows(path, check=montecarlo_row_problem)
 
 
+SINGLE_AGENT_T = 15.0
+"""The default duration [s] of a single-agent family's Monte Carlo runs (a swarm family's is its own ``T``)."""
+
+
+def default_T(family: str) -> float:
+    """The Monte Carlo's default duration [s] for ``family``: a swarm family's own ``T`` (long enough for the
+    crowd to pass, :func:`aicbf_torch.scenarios.swarm.swarm_scenario`), else :data:`SINGLE_AGENT_T`."""
+    from ..scenarios.swarm import swarm_family_of, swarm_scenario
+
+    parsed = swarm_family_of(family)
+    if parsed is None:
+        return SINGLE_AGENT_T
+    name, m, full_output = parsed
+    return float(swarm_scenario(name, m, full_output=full_output).T)
+
+
 def run_montecarlo(
     family: str,
     seeds: Sequence[int],
     modes: Sequence[str],
     out_dir: str | Path,
     *,
-    T: float = 15.0,
+    T: float | None = None,
     overrides: dict[str, Any] | None = None,
     workers: int = 1,
     backend: str = "local",
@@ -215,7 +231,7 @@ def run_montecarlo(
             ``swarm-crossing-M``, ``swarm-random-M``; each also ``/full-output``).
         seeds: the seeds to run.
         modes: the modes to run each seed in (from :data:`aicbf_torch.scenarios.MODES`).
-        T: the duration of every run [s].
+        T: the duration of every run [s] (default :func:`default_T`).
         overrides: dotted settings applied to every scenario (not ``RESERVED`` ones); a rerun into the
             same folder resumes only rows of the same family, ``T`` and settings.
         workers: processes (``local``) or concurrent tasks (``ray``).
@@ -238,6 +254,8 @@ def run_montecarlo(
         raise ConfigError(f"backend {backend!r} is unknown; valid: {', '.join(BACKENDS)}")
     if int(workers) != workers or workers < 1:
         raise ConfigError(f"workers must be a positive integer, got {workers!r}")
+    if T is None:
+        T = default_T(family)
     if not (isinstance(T, (int, float)) and math.isfinite(T) and T > 0):
         raise ConfigError(f"T must be a finite number > 0, got {T!r}")
     reserved = sorted(set(overrides or {}) & set(RESERVED))

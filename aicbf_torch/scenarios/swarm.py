@@ -31,11 +31,23 @@ from ..laws.config import LawConfig
 from ..observers.config import FULL_STATE_C, POSITIONS_C, ObserverConfig
 from .config import ExternalConfig, ScenarioConfig
 
-SHARING = ("none", "half")
-"""How an agent shares a row with another controlled agent: ``none`` (the default) takes the full row, as
-against an uncontrolled agent (no agent knows that another is controlled); ``half`` enforces the row with
-half its input-free part, ``Lg_h u_i >= -drift / 2``, the split of Wang, Ames and Egerstedt (IEEE T-RO
-2017), safe when the other does the same."""
+SHARING = ("half", "reciprocal", "none")
+"""How an agent shares a row with another controlled agent (no agent hears from another; the split assumes that
+the other runs the same rule):
+
+- ``half`` (the default): the split of Wang, Ames and Egerstedt (IEEE T-RO 2017) applied to the rows as they
+  are: the rows against controlled neighbours keep half their input-free part, ``Lg_h u_i >= -drift / 2``,
+  including the agent's own drift and its bound or estimate of the other's acceleration. Pairwise safety is not
+  proved for these rows; it is measured. The oracle, which reads the other's acceleration (under its input of
+  the previous step), keeps its rows whole.
+- ``reciprocal``: the exact split of the position rows, which makes the pair's true barrier forward invariant
+  while both agents' rows hold: the own acceleration whole, no term of the other's acceleration, half of the
+  rest (:func:`aicbf_torch.barriers.robust.robust_position_rows`); modes ``raicbf``, ``rcbf`` and ``oracle``
+  (on ``position_hocbf``, its true-state rows) only. In crowds a squeezed agent's rows can conflict, and a
+  relaxed row breaks the pair's guarantee.
+- ``none``: the full row, as against an uncontrolled agent; the oracle then reads the other's acceleration
+  under its input of the previous step.
+"""
 SWARM_FAMILIES = ("swarm-circle", "swarm-crossing", "swarm-random")
 """The seeded swarm families; ``NAME-M`` has M controlled agents."""
 SPACING = 1.5
@@ -55,11 +67,16 @@ class SwarmSettings:
         goals: each agent's destination, a full state ``(M, n)``.
         estimate_offset: added to a neighbour's true initial state to give every agent's initial
             estimate of it ``(n,)``.
-        sharing: ``none`` or ``half`` (:data:`SHARING`): the rows between two controlled agents.
+        sharing: ``half``, ``reciprocal`` or ``none`` (:data:`SHARING`): the rows between two controlled agents.
         rest_speed: speed [m/s] below which an agent counts as at rest.
         deadlock_time: an agent at rest farther than ``goal_tolerance`` from its goal for this long [s]
             counts as deadlocked.
-        unstick: the deadlock-breaking choice: amplitude [m/s^2] of a seeded random nominal input added
+        detour_angle: the deadlock-breaking choice, a right-hand detour [deg]: while an agent is blocked
+            (its input of the last step differs from its nominal input by more than ``detour_threshold``
+            times the nominal input's size), its nominal controller and its CLF aim at its goal turned by
+            this angle clockwise about the agent; 0 switches it off.
+        detour_threshold: the blocked test's fraction (see ``detour_angle``).
+        unstick: a second deadlock-breaking choice: amplitude [m/s^2] of a seeded random nominal input added
             to an agent's nominal input while it is at rest away from its goal (redrawn every step from
             ``seed``; 0 switches it off, the default).
         names: display names (default ``UAV-1`` ... ``UAV-M``).
@@ -68,9 +85,11 @@ class SwarmSettings:
     starts: list[list[float]] = field(default_factory=list)
     goals: list[list[float]] = field(default_factory=list)
     estimate_offset: list[float] = field(default_factory=lambda: [0.3, -0.3, 0.0, 0.0])
-    sharing: str = "none"
+    sharing: str = "half"
     rest_speed: float = 0.05
     deadlock_time: float = 2.0
+    detour_angle: float = 45.0
+    detour_threshold: float = 0.5
     unstick: float = 0.0
     names: list[str] | None = None
 
@@ -102,10 +121,13 @@ class SwarmConfig(ScenarioConfig):
             raise ConfigError(f"swarm.estimate_offset has {len(s.estimate_offset)} values; give {n} (one per state)")
         if s.sharing not in SHARING:
             raise ConfigError(f"swarm.sharing = {s.sharing!r} is unknown; valid: {', '.join(SHARING)}")
-        for name in ("rest_speed", "deadlock_time"):
+        for name in ("rest_speed", "deadlock_time", "detour_threshold"):
             value = getattr(s, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"swarm.{name} must be a finite number > 0, got {value!r}")
+        if not (isinstance(s.detour_angle, (int, float)) and 0 <= s.detour_angle < 180):
+            raise ConfigError(f"swarm.detour_angle must be an angle in [0, 180) degrees (0: off), "
+                              f"got {s.detour_angle!r}")
         if not (isinstance(s.unstick, (int, float)) and math.isfinite(s.unstick) and s.unstick >= 0):
             raise ConfigError(f"swarm.unstick must be a finite number >= 0 (0: off), got {s.unstick!r}")
         if s.names is not None and len(s.names) != m:
@@ -189,6 +211,9 @@ def _random(m: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, f
 
 
 _GEOMETRY = {"swarm-circle": _circle, "swarm-crossing": _crossing, "swarm-random": _random}
+_LONGEST = {"swarm-circle": 2.0, "swarm-crossing": 2.0, "swarm-random": 2.0 * math.sqrt(2.0)}
+"""The family's longest unjittered path over its size (circle: the radius; crossing: the reach; random: half the
+square's side), the basis of ``T``."""
 _DESCRIPTION = {
     "swarm-circle": "{m} controlled UAVs on a circle swap to the antipodal points (starts jittered, seed {seed})",
     "swarm-crossing": "{m} controlled UAVs in two flows crossing at right angles (starts jittered, seed {seed})",
@@ -201,8 +226,9 @@ def swarm_scenario(family: str, m: int, seed: int = 0, full_output: bool = False
 
     Every agent measures the others through ``C = [I 0]`` (positions) or ``C = I`` (``full_output``); its
     observers' inputs are normalised to the arena, their linear model centred at the initial estimates;
-    the QPs of a step are solved as one batch (``controller.solver = "auto"``). ``T`` is the time the
-    nominal closed loop needs for the longest path, doubled and rounded up to 5 s.
+    the QPs of a step are solved as one batch (``controller.solver = "auto"``). ``T`` is twice the time the
+    nominal closed loop needs for the family's longest path (unjittered), plus one second per agent for the
+    crowd to pass, rounded up to 5 s: the same for every seed.
     """
     if family not in _GEOMETRY:
         raise ConfigError(f"swarm family {family!r} is unknown; valid: {', '.join(SWARM_FAMILIES)}")
@@ -212,8 +238,7 @@ def swarm_scenario(family: str, m: int, seed: int = 0, full_output: bool = False
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng(int(seed))
     starts, goals, half = _GEOMETRY[family](int(m), rng)
-    longest = float(np.linalg.norm(goals - starts, axis=-1).max())
-    T = 5.0 * math.ceil(2 * _nominal_time(longest) / 5.0)
+    T = 5.0 * math.ceil((2 * _nominal_time(_LONGEST[family] * half) + m) / 5.0)
     suffix = "/full-output" if full_output else ""
     observer = ObserverConfig(C=[row[:] for row in (FULL_STATE_C if full_output else POSITIONS_C)],
                               input_offset=[0.0, 0.0, 0.0, 0.0], input_scale=[half, half, 1.5, 1.5],

@@ -48,7 +48,7 @@ from ..observers.bank import ObserverBank
 from ..resources import check_resources
 from .metrics import RunningMetrics
 from .record import SimulationRecord
-from .robust import RobustSignals, RobustSource
+from .robust import RobustSignals, RobustSource, TrueStateSource
 from .signals import SignalSource
 from .step import ControlHalf, Plant, true_pair_values
 
@@ -251,7 +251,8 @@ class LoopParts:
         control_steady: ``control`` or its compiled forward, used once the output derivative exists and,
             where the signals read it, the margin's history (the first one or two samples run ``control``
             eagerly).
-        robust: the robust modes' :class:`~aicbf_torch.sim.robust.RobustSource` (else ``None``).
+        robust: the robust modes' :class:`~aicbf_torch.sim.robust.RobustSource` (a swarm's oracle under
+            reciprocal sharing: :class:`~aicbf_torch.sim.robust.TrueStateSource`; else ``None``).
         uses_margin: whether the controller's rows read an estimation margin.
         error_entries: the state entries whose estimation error the barrier's margin covers (``None``: all).
         position: the local state's position entries.
@@ -260,7 +261,7 @@ class LoopParts:
     integrate: Callable[..., tuple[torch.Tensor, ...]]
     control: ControlHalf | None
     control_steady: Callable[..., tuple[dict, tuple]] | None
-    robust: RobustSource | None
+    robust: RobustSource | TrueStateSource | None
     uses_margin: bool
     error_entries: list[int] | None
     position: list[int]
@@ -425,7 +426,7 @@ def control_step(
     if zhat_dot is None:
         zhat_dot = bank.rates(bank.zhat, y)  # (B, N, n)
     zhat = bank.zhat.clone()
-    rsig = parts.robust(y)
+    rsig = parts.robust(y, z, z_dot)
     result = controller.step_robust(x, rsig, u_nom=u_nom)
     margin = estimation_margin(y - zhat @ bank.C.T, controller.config.gamma)  # (B, N)
     objective = law_result.objective_before if law_result is not None else torch.zeros_like(margin)

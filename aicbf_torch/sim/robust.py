@@ -119,7 +119,9 @@ class RobustSource:
             return (self._p[2] - 2 * self._p[1] + self._p[0]) / (self.dt * self.dt)
         return None
 
-    def __call__(self, y: torch.Tensor) -> RobustSignals:
+    def __call__(self, y: torch.Tensor, z: torch.Tensor | None = None,
+                 z_dot: torch.Tensor | None = None) -> RobustSignals:
+        """The signals of one step from the outputs ``y (B, N, p)`` (``z``, ``z_dot`` are not read)."""
         s, dt = self.s, self.dt
         p = y @ self.Mp.T  # (B, N, k)
         zeros = p.new_zeros(p.shape[:-1])  # (B, N)
@@ -165,3 +167,30 @@ class RobustSource:
         else:
             eps_v = torch.full_like(zeros, s.v0_max)
         return RobustSignals(p, v, a_hat, eps_v, eps_a, chosen_model)
+
+
+class TrueStateSource:
+    """The oracle's :class:`RobustSignals` for the robust rows: the observed agents' true positions,
+    velocities and accelerations, every bound zero (the robust rows with exact signals are the position
+    barrier's exact high-order rows). A swarm's oracle uses it for the reciprocal split with controlled
+    neighbours (:func:`~aicbf_torch.barriers.robust.robust_position_rows`).
+
+    Args:
+        position_indices: the position entries of the observed agents' state.
+        velocity_indices: the velocity entries.
+    """
+
+    def __init__(self, *, position_indices: tuple[int, ...], velocity_indices: tuple[int, ...]) -> None:
+        self.pos, self.vel = list(position_indices), list(velocity_indices)
+
+    def reset(self) -> None:
+        """Nothing to forget (the signals are read afresh every step)."""
+
+    def __call__(self, y: torch.Tensor, z: torch.Tensor | None = None,
+                 z_dot: torch.Tensor | None = None) -> RobustSignals:
+        """The signals from the true states ``z (B, N, n)`` and their rates ``z_dot (B, N, n)``."""
+        if z is None or z_dot is None:
+            raise ConfigError("the oracle's signals read the true states: pass z and z_dot")
+        zeros = z.new_zeros(z.shape[:-1])  # (B, N)
+        return RobustSignals(z[..., self.pos], z[..., self.vel], z_dot[..., self.vel], zeros, zeros,
+                             torch.zeros_like(zeros, dtype=torch.bool))

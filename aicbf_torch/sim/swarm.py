@@ -22,19 +22,23 @@ What the swarm adds, since the observed agents are not (all) :class:`~aicbf_torc
 - :class:`SwarmPlant`: the true integration of every controlled agent (its own input held), the
   external agents and the observers (each seeing the continuous outputs of its neighbours), RK4 as in
   :class:`~aicbf_torch.sim.step.Plant`.
-- :class:`SwarmController`: the controller with responsibility sharing (``swarm.sharing``): ``none``
-  keeps every row whole; ``half`` halves the input-free part of the rows against controlled neighbours.
-- the deadlock-breaking choice ``swarm.unstick`` (off by default): a seeded random nominal input while an
-  agent is at rest away from its goal.
+- :class:`SwarmController`: the controller with responsibility sharing (``swarm.sharing``,
+  :data:`~aicbf_torch.scenarios.swarm.SHARING`): ``none`` keeps every row whole; ``half`` halves the
+  input-free part of the rows against controlled neighbours; ``reciprocal`` splits the position rows exactly
+  (the oracle then reads the true states through :class:`~aicbf_torch.sim.robust.TrueStateSource`).
+- the deadlock-breaking choices: the right-hand detour ``swarm.detour_angle`` (on by default): a blocked
+  agent aims at its goal turned clockwise about itself; ``swarm.unstick`` (off by default): a seeded random
+  nominal input while an agent is at rest away from its goal.
 
 Safety and success are judged on the true states (:mod:`aicbf_torch.sim.swarm_metrics`).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import torch
@@ -49,9 +53,11 @@ from ..control.qp import QPResult
 from ..dynamics.external import ExternalUAVs
 from ..dynamics.local import LOCAL_MODELS
 from ..exceptions import ConfigError
+from ..modes import ROBUST_MODES
 from ..resources import check_device
 from .closed_loop import ControlStep, Simulation, control_step, differing_setting, prepare
 from .integrators import INTEGRATORS
+from .robust import TrueStateSource
 from .swarm_metrics import SwarmMetrics, SwarmRecord
 
 if TYPE_CHECKING:
@@ -141,8 +147,11 @@ class SwarmPlant(nn.Module):
 
 
 class SwarmController(SafetyController):
-    """:class:`SafetyController` whose rows are scaled by ``share (B M, N)`` before every QP (the
-    input-free part only: ``Lg_h u + share * drift >= 0``); ``share = None`` leaves them whole."""
+    """:class:`SafetyController` with responsibility sharing between controlled agents (``swarm.sharing``):
+    ``share (B M, N)`` scales the input-free part of the rows before every QP (``Lg_h u + share * drift >= 0``,
+    ``half``); with ``reciprocal`` the robust rows (and the oracle's) split exactly on the pairs the inherited
+    ``reciprocal (B M, N)`` marks (:func:`~aicbf_torch.barriers.robust.robust_position_rows`). ``None``
+    leaves the rows whole."""
 
     share: torch.Tensor | None = None
 
@@ -273,14 +282,17 @@ def build_swarm(config: SwarmConfig, *, scenarios: Sequence[SwarmConfig] | None 
     flat = cfg.replace(batch=B * M)
     bank = cfg.observer.build(B * M, M - 1 + K, zhat0=zhat0, dtype=dtype, device=device)
     law, derivative = cfg.law.build(bank, cfg.dt)
-    distinct = bool((x_goal != x_goal[:1]).any())
+    distinct = bool((x_goal != x_goal[:1]).any()) or (M > 1 and cfg.swarm.detour_angle > 0)
     nominal = PDNominal(x_goal if distinct else x_goal[0], kp=cfg.nominal_kp, kv=cfg.nominal_kv).to(**tensor)
     controller_cfg = cfg.controller_config()
     controller = SwarmController(local, nominal, controller_cfg)
-    if cfg.swarm.sharing == "half" and M > 1:
+    if cfg.swarm.sharing != "none" and M > 1:
         share = torch.ones(B * M, M - 1 + K, **tensor)
         share[:, : M - 1] = 0.5
-        controller.share = share
+        if reciprocal_rows(cfg):
+            controller.reciprocal = share < 1.0
+        elif cfg.mode != "oracle":  # under half the oracle, which reads the others' accelerations, splits nothing
+            controller.share = share
     safety_barrier = make_barrier(cfg.safety_barrier_name, r_min=controller_cfg.r_min,
                                   alpha1=make_class_k(controller_cfg.hocbf_class_k, controller_cfg.hocbf_gain),
                                   position_indices=controller_cfg.position_indices,
@@ -292,6 +304,24 @@ def build_swarm(config: SwarmConfig, *, scenarios: Sequence[SwarmConfig] | None 
     plant = SwarmPlant(local, external_true, bank, index, cfg.integrator, cfg.dt)
     return Swarm(config=cfg, sim=sim, plant=plant, neighbours=neighbours, index=index, x0=x0, x_goal=x_goal, e0=e0,
                  configs=list(scenarios) if scenarios is not None else None)
+
+
+def reciprocal_rows(config: SwarmConfig) -> bool:
+    """Whether the swarm's rows against controlled neighbours use the exact reciprocal split
+    (``swarm.sharing = "reciprocal"``, :data:`~aicbf_torch.scenarios.swarm.SHARING`).
+
+    Raises:
+        ConfigError: ``reciprocal`` in a mode whose rows are not the position rows (``cbf``, ``aicbf``, or the
+            oracle on another barrier than ``position_hocbf``).
+    """
+    if config.swarm.sharing != "reciprocal" or config.mode == "none":
+        return False
+    barrier = config.controller_config().barrier
+    if config.mode in ROBUST_MODES or (config.mode == "oracle" and barrier == "position_hocbf"):
+        return True
+    raise ConfigError(f"swarm.sharing = 'reciprocal' splits the position rows exactly, in modes raicbf, rcbf and "
+                      f"oracle (on position_hocbf); mode {config.mode!r} with barrier {barrier!r} has other rows: "
+                      "use swarm.sharing='half' or 'none'")
 
 
 def _repeat(t: torch.Tensor, m: int, per_scenario: bool) -> torch.Tensor:
@@ -326,6 +356,16 @@ class SwarmLoop:
     def __init__(self, swarm: Swarm, *, record_estimates: bool = False) -> None:
         self.swarm, cfg, sim = swarm, swarm.config, swarm.sim
         self.parts = prepare(sim)
+        ccfg = sim.controller.config
+        if cfg.mode == "oracle" and sim.controller.reciprocal is not None:
+            self.parts = replace(self.parts, robust=TrueStateSource(position_indices=ccfg.position_indices,
+                                                                    velocity_indices=ccfg.velocity_indices))
+        angle = math.radians(cfg.swarm.detour_angle) if swarm.m > 1 else 0.0
+        if angle > 0 and len(ccfg.position_indices) != 2:
+            raise ConfigError(f"swarm.detour_angle turns goals in the plane; the agents have "
+                              f"{len(ccfg.position_indices)} position entries: set swarm.detour_angle=0")
+        self.turn = (math.cos(angle), math.sin(angle)) if angle > 0 else None
+        self.pos = list(ccfg.position_indices)
         swarm.neighbours.held.zero_()
         self.x, self.e = swarm.x0.clone(), swarm.e0.clone()
         self.metrics = SwarmMetrics(cfg, x_goal=swarm.x_goal, like=self.x, batch=swarm.batch,
@@ -348,6 +388,8 @@ class SwarmLoop:
         y_dot = sim.derivative.update(y, z_dot @ bank.C.T) if sim.derivative is not None else None
         if y_dot is not None:
             bank.check_finite("output derivative y_dot", y_dot)
+        if self.turn is not None:
+            self._aim(x)
         u_nom = None
         if self.gen is not None:
             at_rest = self.metrics.stuck_mask(x)  # (B M,) at rest away from the goal
@@ -360,6 +402,26 @@ class SwarmLoop:
                             own_barrier=controller.barrier)
         self.last = step
         return step
+
+    def _aim(self, x: torch.Tensor) -> None:
+        """The right-hand detour (``swarm.detour_angle``): point the nominal controller and the CLF of every
+        blocked agent (its last input off its nominal input by more than ``swarm.detour_threshold`` of the
+        nominal's size) at its goal turned clockwise about the agent, the others at their goals."""
+        controller, goal = self.swarm.sim.controller, self.swarm.x_goal  # goal (B M, n)
+        if self.last is None:
+            aim = goal
+        else:
+            u_goal = controller.nominal.law(x, goal)  # (B M, m)
+            off = torch.linalg.vector_norm(self.last.result.u - u_goal, dim=-1)
+            blocked = off > self.swarm.config.swarm.detour_threshold * torch.linalg.vector_norm(u_goal, dim=-1)
+            c, s = self.turn
+            d = goal[:, self.pos] - x[:, self.pos]  # (B M, 2)
+            turned = goal.clone()
+            turned[:, self.pos] = x[:, self.pos] + torch.stack([c * d[:, 0] + s * d[:, 1],
+                                                                c * d[:, 1] - s * d[:, 0]], -1)
+            aim = torch.where(blocked[:, None], turned, goal)
+        controller.nominal.destination.copy_(aim)
+        controller.clf.destination.copy_(aim)
 
     @torch.no_grad()
     def advance(self) -> None:
