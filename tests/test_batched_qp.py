@@ -158,3 +158,15 @@ def test_closed_form_barrier_terms_equal_autograd(barrier) -> None:
     torch.testing.assert_close(barrier.values(x, zhat, zeros),
                                torch.func.vmap(torch.func.vmap(barrier.h, in_dims=(None, 0, 0)))(x, zhat, zeros),
                                atol=1e-12, rtol=0)
+
+
+def test_a_problem_with_enormous_rows_does_not_stop_the_batch() -> None:
+    """Rows of size 1e17 make P + G^T G singular in float64: the batch goes on and the other problem is solved."""
+    P = torch.tensor([1.0, 1.0, 1.0], dtype=F64)
+    q = torch.tensor([[-1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]], dtype=F64)
+    G = torch.tensor([[[1.0, 0.0, 0.0]], [[1e17, 1e17, 1e17]]], dtype=F64)
+    h = torch.tensor([[0.5], [1.0]], dtype=F64)
+    sol = solve_batched_qp(P, q, G, h)
+    assert bool(sol.converged[0])
+    torch.testing.assert_close(sol.z[0], torch.tensor([0.5, 0.0, 0.0], dtype=F64), atol=1e-8, rtol=0)
+    assert bool(torch.isfinite(sol.z).all())

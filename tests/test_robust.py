@@ -79,8 +79,8 @@ def test_an_estimate_error_the_bound_covers_does_not_make_raicbf_collide(monkeyp
     assert 0 in cbf["collisions"]
     original = robust_module.RobustSource.__call__
 
-    def wrong(self, y):
-        out = original(self, y)
+    def wrong(self, y, z=None, z_dot=None):
+        out = original(self, y, z, z_dot)
         offset = torch.zeros_like(out.v_hat)
         offset[..., 0] = 0.4
         return robust_module.RobustSignals(out.p, out.v_hat + offset, out.a_hat, out.eps_v + 0.4, out.eps_a,

@@ -289,3 +289,13 @@ def test_swarm_montecarlo_on_a_local_ray_gives_the_local_rows(tmp_path) -> None:
 
     assert len(local) == len(remote) == 6
     assert by_run(local) == by_run(remote)
+
+
+def test_swarm_T_grows_with_the_crowd_and_is_the_montecarlo_default() -> None:
+    from aicbf_torch.montecarlo import SINGLE_AGENT_T, default_T
+
+    times = [get_scenario(f"swarm-circle-{m}").T for m in (4, 8, 16, 32)]
+    assert times == sorted(times) and len(set(times)) == 4
+    assert {get_scenario("swarm-circle-16", seed=s).T for s in range(5)} == {times[2]}  # the same for every seed
+    assert default_T("swarm-circle-16") == times[2] and default_T("swarm-circle-16/full-output") == times[2]
+    assert default_T("random") == default_T("maneuver-6") == SINGLE_AGENT_T

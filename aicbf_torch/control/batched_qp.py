@@ -143,7 +143,10 @@ def solve_batched_qp(
         return v * Pd if Pd is not None else _bmv(Pb_k, v)
 
     # initial point (CVXOPT's): z from (P + G^T G) z = G^T h - q, then s and lambda shifted into the interior
-    z = torch.linalg.solve(Pb + torch.matmul(GT, G), (_bmv(GT, h) - q).unsqueeze(-1)).squeeze(-1)  # (B, nv)
+    # a problem whose G^T G is singular in floating point (rows of enormous size) starts at z = 0
+    z, info = torch.linalg.solve_ex(Pb + torch.matmul(GT, G), (_bmv(GT, h) - q).unsqueeze(-1))
+    z = z.squeeze(-1)  # (B, nv)
+    z = torch.where(((info == 0) & torch.isfinite(z).all(-1)).unsqueeze(-1), z, torch.zeros_like(z))
     s = h - _bmv(G, z)  # (B, R)
     lam = -s
     s = s + (1.0 - s.amin(-1, keepdim=True)).clamp(min=0.0)
