@@ -85,6 +85,8 @@ class ObserverBank(nn.Module):
             ("C_pinv", np.linalg.pinv(C_np)),
             ("A_c_inv", np.linalg.inv(Ac)),
         ):
+            if name == "H":  # H.T, the operand of the innovation's addmm, contiguous however H was given
+                value = np.asfortranarray(value)
             self.register_buffer(name, torch.as_tensor(value, dtype=torch.float64))
         self.register_buffer("zhat", torch.zeros(self.batch, self.n_agents, n, dtype=torch.float64))
         self.register_buffer("model_offset", torch.zeros(self.batch, self.n_agents, n, dtype=torch.float64),
