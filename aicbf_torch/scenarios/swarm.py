@@ -128,6 +128,10 @@ class SwarmConfig(ScenarioConfig):
         if not (isinstance(s.detour_angle, (int, float)) and 0 <= s.detour_angle < 180):
             raise ConfigError(f"swarm.detour_angle must be an angle in [0, 180) degrees (0: off), "
                               f"got {s.detour_angle!r}")
+        position = self.controller.position_indices
+        if s.detour_angle > 0 and m > 1 and len(position) != 2:
+            raise ConfigError(f"swarm.detour_angle turns goals in the plane; the agents have {len(position)} "
+                              "position entries: set swarm.detour_angle=0")
         if not (isinstance(s.unstick, (int, float)) and math.isfinite(s.unstick) and s.unstick >= 0):
             raise ConfigError(f"swarm.unstick must be a finite number >= 0 (0: off), got {s.unstick!r}")
         if s.names is not None and len(s.names) != m:

@@ -360,10 +360,7 @@ class SwarmLoop:
         if cfg.mode == "oracle" and sim.controller.reciprocal is not None:
             self.parts = replace(self.parts, robust=TrueStateSource(position_indices=ccfg.position_indices,
                                                                     velocity_indices=ccfg.velocity_indices))
-        angle = math.radians(cfg.swarm.detour_angle) if swarm.m > 1 else 0.0
-        if angle > 0 and len(ccfg.position_indices) != 2:
-            raise ConfigError(f"swarm.detour_angle turns goals in the plane; the agents have "
-                              f"{len(ccfg.position_indices)} position entries: set swarm.detour_angle=0")
+        angle = math.radians(cfg.swarm.detour_angle) if swarm.m > 1 else 0.0  # planar (checked by SwarmConfig)
         self.turn = (math.cos(angle), math.sin(angle)) if angle > 0 else None
         self.pos = list(ccfg.position_indices)
         swarm.neighbours.held.zero_()
