@@ -20,6 +20,7 @@ nav:
       - Control: api/control.md
       - Dynamics: api/dynamics.md
       - Simulation: api/sim.md
+      - Sensing and estimators: api/sensing.md
       - Scenarios: api/scenarios.md
       - Logging: api/logging.md
       - Checkpoints: api/checkpoints.md

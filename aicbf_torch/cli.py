@@ -14,7 +14,7 @@ from pathlib import Path
 from .exceptions import AicbfError, ConfigError
 from .outputs import Owner, check_output_file, output_path, prepare_output_dir
 from .scenarios import SCENARIOS, get_scenario, parse_value
-from .scenarios.config import MODES, ScenarioConfig
+from .scenarios.config import MODES, ROBUST_MODES, ScenarioConfig
 from .scenarios.swarm import SwarmConfig
 
 
@@ -173,6 +173,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.animate:
         raise ConfigError("--animate draws swarm runs (swarm-circle-M, swarm-crossing-M, swarm-random-M); "
                           "drop it for a single-agent scenario")
+    if (cfg.mode in ROBUST_MODES and not cfg.sensor.perfect
+            and not any(item.split("=", 1)[0].strip() == "robust.compare_estimators" for item in args.set or [])):
+        cfg = cfg.with_overrides({"robust.compare_estimators": True})  # fig_sensor shows every estimator
     check_resources(cfg)
     out = prepare_output_dir(_default_out(args.scenario, cfg.mode) if args.out is None else args.out,
                              overwrite=args.overwrite)
@@ -253,7 +256,7 @@ def cmd_claims(args: argparse.Namespace) -> int:
 
 
 def cmd_montecarlo(args: argparse.Namespace) -> int:
-    from .montecarlo import default_T, parse_seeds, run_montecarlo, write_reports
+    from .montecarlo import default_T, parse_seeds
 
     seeds = parse_seeds(args.seeds)
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
@@ -262,9 +265,59 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
         overrides["device"] = args.device
     if args.T is None:
         args.T = default_T(args.family)
-    _montecarlo_preflight(args, seeds, modes, overrides)
+    levels = None
+    if args.sensors:
+        from .sensing.levels import sensor_level
+
+        levels = {name.strip(): sensor_level(name.strip()) for name in args.sensors.split(",") if name.strip()}
+        clash = sorted(k for level in levels.values() for k in level if k in overrides)
+        if clash:
+            raise ConfigError(f"--sensors sets {clash[0]!r} itself; drop --set {clash[0]}=...")
+    for level in (levels or {"": {}}).values():
+        _montecarlo_preflight(args, seeds, modes, {**overrides, **level})
     default = Path("runs") / "montecarlo" / args.family.replace("/", "_")
     out = output_path(default if args.out is None else args.out)
+    if levels is None:
+        doc, command = _montecarlo_run(args, seeds, modes, overrides, out)
+        if args.update is not None:
+            from .claims import update_document
+            from .montecarlo import markdown
+
+            start, end = _montecarlo_markers(args.family)
+            update_document(args.update, markdown(doc, args.family, command), start=start, end=end)
+            print(f"updated the {args.family} table of {args.update}")
+        print(f"wrote {out}/results.jsonl, montecarlo.json, montecarlo.md, montecarlo.png")
+        return 0
+    from .atomic import atomic_write_bytes
+    from .jsonsafe import dumps
+    from .montecarlo.report import sensors_markdown
+
+    out.mkdir(parents=True, exist_ok=True)
+    docs = {}
+    for name, level in levels.items():
+        print(f"sensor {name}:", file=sys.stderr)
+        docs[name], _ = _montecarlo_run(args, seeds, modes, {**overrides, **level}, out / f"sensor-{name}")
+    command = (f"aicbf montecarlo {args.family} --seeds {args.seeds} --modes {args.modes} --T {args.T:g} "
+               f"--sensors {','.join(levels)}" + "".join(f" --set {item}" for item in args.set or []))
+    table = sensors_markdown(docs, levels, args.family, command)
+    atomic_write_bytes(out / "sensors.md", table.encode())
+    atomic_write_bytes(out / "sensors.json", (dumps({"family": args.family, "command": command, "sensors": levels,
+                                                     "tables": docs}, indent=2) + "\n").encode())
+    if args.update is not None:
+        from .claims import update_document
+
+        start, end = _sensor_markers(args.family)
+        update_document(args.update, table, start=start, end=end)
+        print(f"updated the {args.family} sensor table of {args.update}")
+    print(f"wrote {out}/sensors.md, sensors.json and a Monte Carlo folder per sensor")
+    return 0
+
+
+def _montecarlo_run(args: argparse.Namespace, seeds: list[int], modes: list[str], overrides: dict[str, object],
+                    out: Path) -> tuple[dict, str]:
+    """One Monte Carlo of ``args.family`` with ``overrides`` into ``out``: ``(montecarlo.json's document, command)``."""
+    from .montecarlo import run_montecarlo, write_reports
+
     _check_unlocked(out)
     out = prepare_output_dir(out, overwrite=args.overwrite, owner=_montecarlo_owner(args.family, args.T, overrides))
     total = len(seeds) * len(modes)
@@ -278,25 +331,22 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
 
     rows = run_montecarlo(args.family, seeds, modes, out, T=args.T, overrides=overrides, workers=args.workers,
                           backend=args.backend, chunk_size=args.chunk, on_chunk=progress)
+    sets = [f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in overrides.items() if k != "device"]
     command = (f"aicbf montecarlo {args.family} --seeds {args.seeds} --modes {args.modes} --T {args.T:g}"
-               + "".join(f" --set {item}" for item in args.set or [])
+               + "".join(f" --set {item}" for item in sets)
                + ("" if args.device is None else f" --device {args.device}"))
     doc = write_reports(rows, modes, out, args.family, command)
-    if args.update is not None:
-        from .claims import update_document
-        from .montecarlo import markdown
-
-        start, end = _montecarlo_markers(args.family)
-        update_document(args.update, markdown(doc, args.family, command), start=start, end=end)
-        print(f"updated the {args.family} table of {args.update}")
     for mode, a in doc["modes"].items():
         lo, hi = a["collision_ci95"]
         t_goal = a["median_time_to_goal"]
         print(f"{mode:8s} scenarios={a['scenarios']} collision_rate={100 * a['collision_rate']:.1f}% "
               f"[{100 * lo:.1f}, {100 * hi:.1f}] goal_rate={100 * a['goal_rate']:.1f}% "
               f"median_time_to_goal={'-' if t_goal is None else f'{t_goal:.3g} s'}")
-    print(f"wrote {out}/results.jsonl, montecarlo.json, montecarlo.md, montecarlo.png")
-    return 0
+    return doc, command
+
+
+def _sensor_markers(family: str) -> tuple[str, str]:
+    return f"<!-- sensors:{family}:start -->", f"<!-- sensors:{family}:end -->"
 
 
 def _montecarlo_markers(family: str) -> tuple[str, str]:
@@ -320,16 +370,18 @@ def _montecarlo_preflight(args: argparse.Namespace, seeds: list[int], modes: lis
     reserved = sorted(set(overrides) & set(RESERVED))
     if reserved:
         raise ConfigError(f"setting(s) {reserved} are set by the Monte Carlo itself; use --seeds, --modes and --T")
-    unknown = [m for m in modes if m not in MODES]
-    if unknown or not modes:
-        raise ConfigError(f"--modes {args.modes!r}: unknown mode(s) {unknown} or none given; valid modes: "
-                          f"{', '.join(MODES)}")
+    from .modes import split_mode
+
+    if not modes:
+        raise ConfigError(f"--modes {args.modes!r} names no mode; valid modes: {', '.join(MODES)}")
+    for m in modes:
+        split_mode(m)
     if args.workers is None or isinstance(args.workers, bool) or args.workers < 1:
         raise ConfigError(f"--workers must be a positive integer, got {args.workers!r}")
     if args.chunk is not None and args.chunk < 1:
         raise ConfigError(f"--chunk must be a positive integer, got {args.chunk!r}")
     settings = {**MONTECARLO_DEFAULTS, **overrides}
-    cfg = get_scenario(args.family, seed=seeds[0], mode=modes[0], T=args.T, record_every=5, **settings)
+    cfg = get_scenario(args.family, seed=seeds[0], mode=split_mode(modes[0])[0], T=args.T, record_every=5, **settings)
     size = args.chunk or max(1, min(250, -(-len(seeds) // args.workers)))
     parallel = min(args.workers, len(modes) * -(-len(seeds) // size))
     check_resources(cfg.replace(batch=min(size, len(seeds)) * parallel), what="the Monte Carlo's concurrent batches",
@@ -337,7 +389,8 @@ def _montecarlo_preflight(args: argparse.Namespace, seeds: list[int], modes: lis
     if args.update is not None:
         from .claims import check_document
 
-        check_document(args.update, *_montecarlo_markers(args.family))
+        markers = _sensor_markers(args.family) if getattr(args, "sensors", None) else _montecarlo_markers(args.family)
+        check_document(args.update, *markers)
 
 
 def _montecarlo_owner(family: str, T: float, overrides: dict[str, object]) -> Owner:
@@ -451,8 +504,10 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--chunk", type=int, help="scenarios per batched run (default: seeds / workers, at most 250)")
     mc.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_device(mc)
+    mc.add_argument("--sensors", help="a comma list of named sensors (perfect, 1mm, 5mm, 20mm-20hz, 50mm-10hz): one "
+                    "Monte Carlo per sensor in OUT/sensor-NAME and one table of all in OUT/sensors.md")
     mc.add_argument("--update", type=Path, help="rewrite this family's table between its markers in a markdown "
-                    "file (<!-- montecarlo:FAMILY:start --> ... end -->)")
+                    "file (<!-- montecarlo:FAMILY:start --> ... end -->; with --sensors <!-- sensors:FAMILY:start -->)")
     mc.set_defaults(func=cmd_montecarlo)
 
     from .bench import add_bench_command

@@ -125,7 +125,8 @@ def run_experiment(
         from .logging.tensorboard import FLUSH_EVERY, LiveEvents
 
         flush_every = FLUSH_EVERY if flush_every is None else flush_every
-        live = LiveEvents(event_dirs(out_dir, config.batch), sim.x_goal, sim.local.position_indices, flush_every)
+        live = LiveEvents(event_dirs(out_dir, config.batch), sim.x_goal, sim.local.position_indices, flush_every,
+                          measurements=not config.sensor.perfect)
     what = f"{config.name} [{config.mode}]" + (f", {config.batch} scenarios" if config.batch > 1 else "")
     say(f"simulating {what}: {config.T:g} s of simulated time, {config.steps} steps"
         + (f"; events stream to {Path(out_dir) / 'tb'} every {live.flush_every} steps" if live else ""))

@@ -10,3 +10,19 @@ ROBUST_MODES = ("raicbf", "rcbf")
 """The modes whose rows are the robust position rows on measured outputs."""
 PAPER_MODES = ("none", "cbf", "aicbf")
 """The three modes of the paper's Fig. 11."""
+
+ESTIMATOR_VARIANTS = ("difference", "kalman", "observer")
+"""The estimators a robust mode can name in a Monte Carlo's mode list: ``raicbf:kalman`` is ``raicbf`` with
+``robust.estimator = "kalman"``."""
+
+
+def split_mode(spec: str) -> tuple[str, str | None]:
+    """``(mode, estimator)`` of a mode name with an optional ``:estimator`` (``raicbf:kalman``); raises
+    :class:`~aicbf_torch.exceptions.ConfigError` naming the valid forms."""
+    from .exceptions import ConfigError
+
+    mode, sep, estimator = spec.partition(":")
+    if mode not in MODES or (sep and (mode not in ROBUST_MODES or estimator not in ESTIMATOR_VARIANTS)):
+        raise ConfigError(f"unknown mode {spec!r}; valid: {', '.join(MODES)}, and a robust mode with its estimator: "
+                          + ", ".join(f"{m}:{e}" for m in ROBUST_MODES for e in ESTIMATOR_VARIANTS))
+    return mode, (estimator or None)

@@ -138,7 +138,7 @@ def test_infeasible_hard_rows_are_relaxed_marked_and_counted() -> None:
         warnings.simplefilter("error")  # warned once per kind only
         ctl.step(**approaching())
     assert ctl.summary() == {"steps": 2, "scenario_steps": 2, "cbf_relaxed_steps": 2, "qp_failures": 0,
-                             "nonfinite_rows_steps": 0}
+                             "nonfinite_rows_steps": 0, "implausible_fallback_steps": 0}
 
 
 @pytest.mark.parametrize("kind", ["brake", "nominal", "last_safe"])

@@ -79,8 +79,8 @@ def test_an_estimate_error_the_bound_covers_does_not_make_raicbf_collide(monkeyp
     assert 0 in cbf["collisions"]
     original = robust_module.RobustSource.__call__
 
-    def wrong(self, y, z=None, z_dot=None):
-        out = original(self, y, z, z_dot)
+    def wrong(self, y, z=None, z_dot=None, **kwargs):
+        out = original(self, y, z, z_dot, **kwargs)
         offset = torch.zeros_like(out.v_hat)
         offset[..., 0] = 0.4
         return robust_module.RobustSignals(out.p, out.v_hat + offset, out.a_hat, out.eps_v + 0.4, out.eps_a,
@@ -139,3 +139,64 @@ def test_bounds_and_robust_terms_reach_figures_and_tensorboard(tmp_path):
     for group in ("bound_velocity", "error_velocity", "bound_acceleration", "error_acceleration",
                   "row_worst_case_term"):
         assert f"robust/{group}/UAV-1" in tags, group
+
+
+def test_rows_with_estimated_positions_lower_bound_the_true_derivative_of_psi():
+    """With positions known only within eps_p (a real sensor), each agent's three vertex rows: for any input, the
+    least of them is <= the true psi' + a(psi), the rows' h and psi are <= the true ones, for every true state
+    (position, velocity, acceleration) inside the bounds."""
+    gen = torch.Generator().manual_seed(1)
+    local = PlanarUAV().double()
+    B, N = 64, 3
+    x = torch.randn(B, 4, generator=gen, dtype=F64) * 2
+    p_hat = x[:, None, :2] + torch.randn(B, N, 2, generator=gen, dtype=F64) * 1.5
+    v_hat = torch.randn(B, N, 2, generator=gen, dtype=F64)
+    a_hat = torch.randn(B, N, 2, generator=gen, dtype=F64)
+    dist_hat = (x[:, None, :2] - p_hat).norm(dim=-1)
+    eps_p = torch.rand(B, N, generator=gen, dtype=F64) * 0.5 * dist_hat  # up to half the distance
+    eps_v = torch.rand(B, N, generator=gen, dtype=F64) * 0.5
+    eps_a = torch.rand(B, N, generator=gen, dtype=F64)
+    k1, k = 1.7, 1.3
+    f, g = local.f(x), local.g(x)
+    rows = robust_position_rows(x, f, g, local.f_jacobian(x), p_hat, v_hat, a_hat, eps_v, eps_a,
+                                position_indices=(0, 1), r_min=0.5, alpha1=LinearClassK(k1), class_k=LinearClassK(k),
+                                eps_p=eps_p)
+    assert rows.vertices == 3 and tuple(rows.Lg_h.shape) == (B, 3 * N, 2)
+
+    def inside(eps: torch.Tensor) -> torch.Tensor:
+        d = torch.randn(B, N, 2, generator=gen, dtype=F64)
+        return d / d.norm(dim=-1, keepdim=True) * eps.unsqueeze(-1) * torch.rand(B, N, 1, generator=gen, dtype=F64)
+
+    for _ in range(30):
+        p, v, a = p_hat + inside(eps_p), v_hat + inside(eps_v), a_hat + inside(eps_a)
+        u = torch.randn(B, 2, generator=gen, dtype=F64) * 3
+        d = x[:, None, :2] - p
+        dist = d.norm(dim=-1)
+        nu = d / dist.unsqueeze(-1)
+        r = x[:, None, 2:] - v
+        acc = (f + torch.einsum("bnm,bm->bn", g, u))[:, None, 2:]
+        tangential = r - nu * (nu * r).sum(-1, keepdim=True)
+        psi = (nu * r).sum(-1) + k1 * (dist - 0.5)
+        psi_dot = tangential.square().sum(-1) / dist + (nu * (acc - a)).sum(-1) + k1 * (nu * r).sum(-1)
+        least = rows.residual(u).reshape(B, N, 3).amin(-1)
+        assert bool((rows.per_agent(rows.h) <= dist - 0.5 + 1e-12).all())
+        assert bool((rows.per_agent(rows.psi) <= psi + 1e-12).all())
+        assert bool((least <= psi_dot + k * psi + 1e-9).all())
+
+
+def test_rows_with_zero_position_error_are_the_measured_position_rows():
+    """eps_p = 0 gives three copies of the rows of measured positions."""
+    gen = torch.Generator().manual_seed(2)
+    local = PlanarUAV().double()
+    B, N = 8, 2
+    x = torch.randn(B, 4, generator=gen, dtype=F64) * 2
+    p = torch.randn(B, N, 2, generator=gen, dtype=F64) * 2
+    v_hat, a_hat = torch.randn(B, N, 2, generator=gen, dtype=F64), torch.randn(B, N, 2, generator=gen, dtype=F64)
+    eps_v, eps_a = torch.rand(B, N, generator=gen, dtype=F64), torch.rand(B, N, generator=gen, dtype=F64)
+    args = (x, local.f(x), local.g(x), local.f_jacobian(x), p, v_hat, a_hat, eps_v, eps_a)
+    exact = robust_position_rows(*args, position_indices=(0, 1), r_min=0.5)
+    tripled = robust_position_rows(*args, position_indices=(0, 1), r_min=0.5, eps_p=torch.zeros(B, N, dtype=F64))
+    u = torch.randn(B, 2, generator=gen, dtype=F64)
+    residual = tripled.residual(u).reshape(B, N, 3)
+    torch.testing.assert_close(residual, exact.residual(u).unsqueeze(-1).expand(B, N, 3))
+    torch.testing.assert_close(tripled.per_agent(tripled.psi), exact.psi)

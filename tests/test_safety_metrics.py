@@ -18,11 +18,13 @@ from aicbf_torch.sim.closed_loop import batch_scenarios
 
 def test_h_true_is_the_same_position_barrier_in_every_mode():
     """fig11 collides in mode none at 0.095 m: its true barrier must show it (the full-state one did not)."""
-    by_mode = {m: simulate(get_scenario("fig11", mode=m, T=2.0)).summary for m in ("none", "cbf", "aicbf", "oracle")}
-    none = by_mode["none"]
+    runs = {m: simulate(get_scenario("fig11", mode=m, T=2.0)) for m in ("none", "cbf", "aicbf", "oracle")}
+    none = runs["none"].summary
     assert none["collisions"] and none["min_true_h"] < 0
-    for s in by_mode.values():  # h_true = |p - p_ext| - r_min, whatever the mode
-        assert s["min_true_h"] == pytest.approx(s["min_true_distance"] - 0.5, abs=1e-9)
+    for r in runs.values():  # h_true = |p - p_ext| - r_min at every step, whatever the mode
+        s = r.summary
+        assert s["min_true_h"] == pytest.approx(float(r.record.distance.min()) - 0.5, abs=1e-9)
+        assert s["min_true_distance"] <= float(r.record.distance.min()) + 1e-12  # judged inside the steps too
 
 
 def test_margin_validity_uses_the_error_the_barrier_reads():

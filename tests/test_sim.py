@@ -36,7 +36,11 @@ def test_cli_run_writes_summary_figures_and_tensorboard(tmp_path):
     assert "weights/UAV-1" in tags["histograms"]
     assert "figures/fig9_barriers" in tags["images"]
     distances = [min(e.value for e in acc.Scalars(f"distance/UAV-{i + 1}")) for i in range(4)]
-    assert min(distances) == pytest.approx(summary["min_true_distance"], rel=1e-6)
+    # the scalars are the distances at the control steps (h_true = distance - r_min there); the summary's least
+    # distance is judged inside the steps too, so it is at most theirs
+    assert min(distances) == pytest.approx(summary["min_true_h"] + 0.5, rel=1e-6)
+    assert summary["min_true_distance"] <= min(distances) + 1e-7
+    assert summary["min_true_distance"] == pytest.approx(min(distances), abs=1e-3)
     assert len(acc.Scalars("delta")) == 101
     assert max(e.value for e in acc.Scalars("delta")) == pytest.approx(summary["max_delta"], rel=1e-5, abs=1e-6)
 

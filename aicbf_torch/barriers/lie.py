@@ -52,6 +52,8 @@ class BarrierRows:
             degree 2; zero when the margin rate is off).
         class_k_term: ``(B, N)`` ``a(h)`` (``a(psi1)`` for degree 2).
         psi: ``(B, N)`` ``psi1`` for a relative-degree-2 barrier, else ``None``.
+        vertices: rows per agent (the robust rows with estimated positions write three, agent-major: every
+            tensor is then ``(B, 3 N, ...)``, ``h`` and ``psi`` repeated); 1 otherwise.
     """
 
     h: torch.Tensor
@@ -61,6 +63,11 @@ class BarrierRows:
     margin_term: torch.Tensor
     class_k_term: torch.Tensor
     psi: torch.Tensor | None = None
+    vertices: int = 1
+
+    def per_agent(self, t: torch.Tensor) -> torch.Tensor:
+        """``(B, N)``: the first of each agent's rows of ``t (B, R)`` (``R = vertices N``)."""
+        return t if self.vertices == 1 else t[:, :: self.vertices]
 
     @property
     def drift(self) -> torch.Tensor:

@@ -18,6 +18,8 @@ from .qp import check_solver
 
 ZHAT_DDOT_MODES = ("observer", "zero")
 NONFINITE_POLICIES = ("raise", "fallback")
+IMPLAUSIBLE_POLICIES = ("auto", "warn", "fallback")
+HOLD_MARGINS = ("auto", "on", "off")
 
 
 def _positive(name: str, value: object) -> None:
@@ -58,7 +60,14 @@ class ControllerConfig:
             box the QP may return any input its rows ask for.
         u_plausible: a bound on every input's magnitude (for the planar UAV, an acceleration in m/s^2)
             beyond which a scenario-step is counted (``implausible_input_steps`` in the run summary) and
-            warned about once; not enforced (that is the box's job).
+            warned about once; enforced only by ``on_implausible``.
+        on_implausible: what an input beyond ``u_plausible`` does: ``warn`` (apply it, counted and warned),
+            ``fallback`` (the scenario is held by the fallback input from then on, counted) or ``auto``
+            (``fallback`` with a real sensor, whose noise can drive an observer's rows to any input, ``warn``
+            with the perfect one).
+        hold_margin: the sampled-data margin of the rows (``on``: every row asks for as much more than zero as
+            its value at the held input fell over the last step, so that it stays non-negative over the coming
+            step; ``off``; ``auto``: ``on`` for the oracle with a real sensor, else ``off``).
         slack_weight: weight of the barrier slacks when the hard QP fails.
         fallback: ``brake``, ``nominal`` or ``last_safe``, applied when the relaxed QP fails too.
         brake_gain: ``k_brake`` of ``u = -k_brake v``.
@@ -96,6 +105,8 @@ class ControllerConfig:
     velocity_indices: tuple[int, ...] = (2, 3)
     active_tol: float = 1e-6
     on_nonfinite: str = "raise"
+    on_implausible: str = "auto"
+    hold_margin: str = "auto"
     solver_options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -148,6 +159,14 @@ class ControllerConfig:
                 f"ControllerConfig.on_nonfinite = {self.on_nonfinite!r} is unknown; "
                 f"valid: {', '.join(NONFINITE_POLICIES)}"
             )
+        if self.hold_margin not in HOLD_MARGINS:
+            raise ConfigError(f"ControllerConfig.hold_margin = {self.hold_margin!r} is unknown; "
+                              f"valid: {', '.join(HOLD_MARGINS)}")
+        if self.on_implausible not in IMPLAUSIBLE_POLICIES:
+            raise ConfigError(
+                f"ControllerConfig.on_implausible = {self.on_implausible!r} is unknown; "
+                f"valid: {', '.join(IMPLAUSIBLE_POLICIES)}"
+            )
         if not isinstance(self.margin_rate, bool):
             raise ConfigError(f"ControllerConfig.margin_rate must be True or False, got {self.margin_rate!r}")
         for name in ("position_indices", "velocity_indices"):
@@ -159,6 +178,10 @@ class ControllerConfig:
             raise ConfigError(f"ControllerConfig.solver_options must be a dict, got {self.solver_options!r}")
 
 
+ESTIMATOR_NAMES = ("auto", "difference", "kalman", "observer")
+KALMAN_MODELS = ("cv", "ca")
+
+
 @dataclass
 class RobustConfig:
     """Bounds of the robust modes (``raicbf``, ``rcbf``; see :mod:`aicbf_torch.sim.robust`).
@@ -166,10 +189,26 @@ class RobustConfig:
     Attributes:
         a_max: the largest external acceleration [m/s^2]: ``rcbf``'s fixed bound, ``raicbf``'s prior.
         v0_max: the largest external speed [m/s] before a velocity estimate exists (first sample).
-        window: the learned envelope's memory [s] (``raicbf``).
-        gain: its factor on the largest recent residual (``raicbf``).
-        floor: its additive floor [m/s^2] (``raicbf``).
-        warmup: residuals needed before the learned bound is used (``raicbf``).
+        window: the learned envelope's memory [s] (``raicbf``; with a real sensor, the calibrated bounds').
+        gain: its factor on the largest recent residual (``raicbf``, perfect sensor).
+        floor: its additive floor [m/s^2] (``raicbf``, perfect sensor).
+        warmup: residuals (scores) needed before the learned (calibrated) bound is used.
+        estimator: what estimates the external agents for the rows: ``difference`` (the backward difference of
+            the samples), ``kalman`` (a Kalman filter), ``observer`` (the learned NN adaptive observer) or
+            ``auto`` (``observer`` in ``raicbf``, ``difference`` in ``rcbf``).
+        risk: the declared risk of each run of bounds: the long-run fraction of control steps at which a bound
+            the rows use may fail (split evenly over position, velocity and acceleration; real sensor).
+        hindsight: the window [s] of the later samples whose fit judges an estimate's position and velocity
+            (twice that for its acceleration; real sensor).
+        risk_gain: how far the bounds' inflation moves per missed step (real sensor).
+        kalman_model: the Kalman filter's model, ``ca`` (constant acceleration) or ``cv`` (constant velocity).
+        kalman_q: its process noise's spectral density (unset: ``(a_max / 6)^2``).
+        model_q: the learned observer's model-aided filter's process noise, the learned model's error
+            [m^2/s^3].
+        model_alpha: the learning rate of the learned observer estimator's law (its network and law otherwise
+            ``observer.*`` and ``law.*``); unset: ``law.alpha``.
+        compare_estimators: run the other estimators beside the rows' one and record their estimates and bounds
+            (figures, TensorBoard; the rows read only ``estimator``'s).
     """
 
     a_max: float = 6.0
@@ -178,8 +217,40 @@ class RobustConfig:
     gain: float = 2.0
     floor: float = 0.2
     warmup: int = 10
+    estimator: str = "auto"
+    risk: float = 0.01
+    hindsight: float = 1.0
+    risk_gain: float = 0.05
+    kalman_model: str = "ca"
+    kalman_q: float | None = None
+    model_q: float = 0.003
+    model_alpha: float | None = 0.5
+    compare_estimators: bool = False
+
+    def resolved_estimator(self, mode: str) -> str:
+        """The estimator ``mode`` runs: ``estimator``, with ``auto`` as ``observer`` in ``raicbf`` and
+        ``difference`` in ``rcbf`` (which learns nothing)."""
+        if self.estimator != "auto":
+            return self.estimator
+        return "observer" if mode == "raicbf" else "difference"
 
     def __post_init__(self) -> None:
+        if self.estimator not in ESTIMATOR_NAMES:
+            raise ConfigError(f"RobustConfig.estimator = {self.estimator!r} is unknown; valid: "
+                              f"{', '.join(ESTIMATOR_NAMES)}")
+        if self.kalman_model not in KALMAN_MODELS:
+            raise ConfigError(f"RobustConfig.kalman_model = {self.kalman_model!r} is unknown; valid: "
+                              f"{', '.join(KALMAN_MODELS)}")
+        if isinstance(self.risk, bool) or not isinstance(self.risk, (int, float)) or not 0 < self.risk < 1:
+            raise ConfigError(f"RobustConfig.risk must be a probability in (0, 1), e.g. 0.01; got {self.risk!r}")
+        if not isinstance(self.compare_estimators, bool):
+            raise ConfigError(f"RobustConfig.compare_estimators must be true or false, got {self.compare_estimators!r}")
+        for name in ("hindsight", "risk_gain", "kalman_q", "model_q", "model_alpha"):
+            value = getattr(self, name)
+            if value is None and name in ("kalman_q", "model_alpha"):
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ConfigError(f"RobustConfig.{name} must be a finite number > 0, got {value!r}")
         for name in ("a_max", "v0_max", "window", "gain"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:

@@ -50,6 +50,8 @@ class ControllerCounters:
             (including the ``nonfinite_rows_steps``).
         nonfinite_rows_steps: scenario-steps whose barrier rows held NaN or Inf, where the fallback was
             applied (``on_nonfinite = "fallback"``).
+        implausible_fallback_steps: scenario-steps held by the fallback since their QP's input first exceeded
+            ``u_plausible`` (``on_implausible = "fallback"``).
     """
 
     steps: int = 0
@@ -57,6 +59,7 @@ class ControllerCounters:
     cbf_relaxed_steps: int = 0
     qp_failures: int = 0
     nonfinite_rows_steps: int = 0
+    implausible_fallback_steps: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -141,6 +144,8 @@ class SafetyController:
         )
         self.counters = ControllerCounters()
         self._warned: set[QPStatus] = set()
+        self.diverged: torch.Tensor | None = None
+        self._held_rows: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         self.last_rows: BarrierRows | None = None
         self._rows_fn = self.rows_module()
         self._check_input_acts_on_barrier()
@@ -220,6 +225,8 @@ class SafetyController:
         self.counters = ControllerCounters()
         self.fallback.reset()
         self._warned.clear()
+        self.diverged: torch.Tensor | None = None  # (B,) bool: scenarios held by the fallback (on_implausible)
+        self._held_rows = None  # the last step's rows (drift, Lg_h) and input, for the hold margin
 
     def summary(self) -> dict[str, int]:
         """The counters as a dict, for the run summary."""
@@ -377,7 +384,7 @@ class SafetyController:
         rows = robust_position_rows(
             x, f, g, jac, s.p, s.v_hat, s.a_hat, s.eps_v, s.eps_a,
             position_indices=cfg.position_indices, r_min=cfg.r_min, alpha1=self.alpha1, class_k=self.class_k,
-            reciprocal=self.reciprocal,
+            reciprocal=self.reciprocal, eps_p=s.eps_p,
         )
         return self._solve(x, rows, self.clf(x, f, g), u_nom)
 
@@ -389,6 +396,9 @@ class SafetyController:
             check_shape("u_nom", check_tensor("u_nom", u_nom), (x.shape[0], self.dynamics.input_dim), "(B, m)")
             check_finite("u_nom", u_nom)
         u_nom = u_nom.detach().to(x.dtype)
+        exact = rows
+        if self.config.hold_margin == "on":
+            rows = self._with_hold_margin(rows)
         bad = self._nonfinite_rows(rows)  # (B,) bool or None
         if bad is not None:
             rows = _zero_rows(rows, bad)
@@ -399,16 +409,42 @@ class SafetyController:
             clf_terms.Lf_V + self.config.clf_rate * clf_terms.V,
             u_nom,
             fallback_u=lambda: self.fallback(x, u_nom),
-            h=rows.h,
+            h=rows.per_agent(rows.h),
             skip=bad,
         )
         if bad is not None:
             self.counters.nonfinite_rows_steps += int(bad.sum())
             result.nonfinite = bad.cpu()
+        wild = result.u.abs().amax(-1) > self.config.u_plausible  # (B,)
+        result.implausible = wild
+        if self.config.on_implausible == "fallback":
+            # a scenario whose rows asked for an input no vehicle has is held by the fallback from then on
+            held = wild if self.diverged is None or self.diverged.shape != wild.shape else self.diverged | wild
+            self.diverged = held
+            if bool(held.any()):
+                result.u = torch.where(held.unsqueeze(-1), self.fallback(x, u_nom).to(result.u), result.u)
+                result.implausible = held
+                self.counters.implausible_fallback_steps += int(held.sum())
+        if self.config.hold_margin == "on":
+            self._held_rows = (exact.drift.detach(), exact.Lg_h.detach(), result.u.detach())
         result.V = clf_terms.V.detach()
         self._record(result)
         self.last_rows = rows
         return result
+
+    def _with_hold_margin(self, rows: BarrierRows) -> BarrierRows:
+        """``rows`` asking for the sampled-data margin: ``max(0, R_{k-1}(u_{k-1}) - R_k(u_{k-1}))``, how much each
+        row's value at the held input fell over the last step (``R = drift + Lg_h u``), so that the row, met at
+        the sample, stays non-negative over the coming step while its rate changes slowly."""
+        held = self._held_rows
+        if held is None or held[0].shape != rows.drift.shape or held[1].shape != rows.Lg_h.shape:
+            return rows
+        drift, Lg, u = held
+        before = drift + torch.einsum("bkm,bm->bk", Lg, u)
+        now = rows.drift + torch.einsum("bkm,bm->bk", rows.Lg_h, u)
+        fall = torch.nan_to_num((before - now).clamp_min(0.0), nan=0.0, posinf=0.0)
+        return BarrierRows(rows.h, rows.Lf_h, rows.Lg_h, rows.LF_h, rows.margin_term - fall, rows.class_k_term,
+                           rows.psi, rows.vertices)
 
     def _nonfinite_rows(self, rows: BarrierRows) -> torch.Tensor | None:
         """``None`` when every row term is finite; else raise, or (``on_nonfinite = "fallback"``) the
@@ -466,4 +502,4 @@ def _zero_rows(rows: BarrierRows, bad: torch.Tensor) -> BarrierRows:
         return torch.where(mask, t, torch.zeros((), dtype=t.dtype, device=t.device))
 
     return BarrierRows(clean(rows.h), clean(rows.Lf_h), clean(rows.Lg_h), clean(rows.LF_h), clean(rows.margin_term),
-                       clean(rows.class_k_term), None if rows.psi is None else clean(rows.psi))
+                       clean(rows.class_k_term), None if rows.psi is None else clean(rows.psi), rows.vertices)

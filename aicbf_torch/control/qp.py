@@ -79,6 +79,8 @@ class QPResult:
         solve_time: wall time in the QP backend this step, seconds.
         nonfinite: ``(B,)`` bool, the barrier rows held NaN or Inf and the fallback was applied
             (``None`` when every row was finite).
+        implausible: ``(B,)`` bool, the QP's input exceeded ``controller.u_plausible`` (where
+            ``on_implausible = "fallback"`` the fallback input is ``u``); ``None`` when not checked.
     """
 
     u: torch.Tensor
@@ -94,6 +96,7 @@ class QPResult:
     V: torch.Tensor | None = None
     solve_time: float = 0.0
     nonfinite: torch.Tensor | None = None
+    implausible: torch.Tensor | None = None
 
     @property
     def status(self) -> list[QPStatus]:

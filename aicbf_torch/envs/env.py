@@ -196,13 +196,14 @@ class AICBFEnv(gym.Env[np.ndarray, np.ndarray]):
         self._require_reset()
         return self._z @ self._C.T
 
-    def carry_observers(self, bank: ObserverBank, zhat_dot: torch.Tensor) -> None:
+    def carry_observers(self, bank: ObserverBank, zhat_dot: torch.Tensor, y_held: torch.Tensor | None = None) -> None:
         """Integrate ``bank``'s estimates jointly with the world over the next :meth:`step` only.
 
         The observers see the continuous output ``C z(t)`` inside the step (the simulator's
         :class:`~aicbf_torch.sim.step.Plant`), which a wrapper that sees only the sampled outputs cannot give
-        them; ``zhat_dot`` ``(1, N, n)`` is their rate at this sample (the learning law's). The bank's
-        estimates hold the values at the next sample after that step.
+        them, or, with a real sensor, the sample it holds, ``y_held (1, N, p)``; ``zhat_dot`` ``(1, N, n)`` is their
+        rate at this sample (the learning law's). The bank's estimates hold the values at the next sample after
+        that step.
         """
         self._require_reset()
         N, n = self.dims[2], self.dims[0]
@@ -211,7 +212,7 @@ class AICBFEnv(gym.Env[np.ndarray, np.ndarray]):
                              f"needs (1, {N}, {n}): build the bank for batch 1 and this scenario's agents")
         if zhat_dot.shape != bank.zhat.shape:
             raise ShapeError(f"zhat_dot has shape {tuple(zhat_dot.shape)}, expected (1, {N}, {n})")
-        self._carried = (bank, zhat_dot)
+        self._carried = (bank, zhat_dot, y_held)
 
     # ---- the step -----------------------------------------------------------------------------------
 
@@ -246,11 +247,11 @@ class AICBFEnv(gym.Env[np.ndarray, np.ndarray]):
         z_dot = sim.external(self._z, tt)  # (1, N, n)
         carried, self._carried = self._carried, None
         if carried is not None:
-            bank, zhat_dot = carried
+            bank, zhat_dot, y_held = carried
             plant = self._plant
             if plant is None or plant.bank is not bank:
                 plant = self._plant = Plant(sim.local, sim.external, bank, cfg.integrator, cfg.dt)
-            self._x, self._z, zhat = plant(self._x, self._z, bank.zhat, u, tt, z_dot, zhat_dot)
+            self._x, self._z, zhat = plant(self._x, self._z, bank.zhat, u, tt, z_dot, zhat_dot, y_held)
             bank.zhat.copy_(zhat)
             return
         local, external = sim.local, sim.external

@@ -31,7 +31,7 @@ import torch
 
 from ..exceptions import ConfigError, MeasurementError, ShapeError
 from ..observers.bank import ObserverBank
-from ..sim.closed_loop import LoopParts, Simulation, build_simulation, control_step, prepare
+from ..sim.closed_loop import LoopParts, Simulation, build_simulation, control_step, prepare, read_outputs
 from .adapters import drop_goal_row
 from .env import AICBFEnv
 
@@ -101,6 +101,7 @@ class SafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray], 
             drop_goal_row(sim.controller)
         self.simulation, self._parts = sim, prepare(sim)
         self._history = (None, None)
+        self._k = 0
         info["estimation_error"] = self._estimation_error()
         return obs, info
 
@@ -114,18 +115,17 @@ class SafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray], 
         x, z = world.true_state()
         tt = torch.tensor(world.t, dtype=x.dtype, device=x.device)
         CT = bank.C.T
-        y = world.measurement()
-        bank.check_measurement(y)
         z_dot = world.simulation.external(z, tt)
-        y_dot = sim.derivative.update(y, z_dot @ CT) if sim.derivative is not None else None
-        if y_dot is not None:
-            bank.check_finite("output derivative y_dot", y_dot)
+        reading, y_dot = read_outputs(sim, self._k, world.measurement(), z_dot @ CT)  # through the scenario's sensor
+        y = reading.y
         u_nom = torch.as_tensor(raw, dtype=x.dtype, device=x.device).unsqueeze(0)  # (1, m)
-        step, self._history = control_step(sim, parts, x, z, z_dot, y, y_dot, tt, self._history, u_nom=u_nom)
+        step, self._history = control_step(sim, parts, x, z, z_dot, y, y_dot, tt, self._history, u_nom=u_nom,
+                                           reading=reading, k=self._k)
+        self._k += 1
         result, zhat_dot = step.result, step.zhat_dot
         space = self.action_space
         applied = np.clip(result.u[0].cpu().numpy(), space.low, space.high).astype(space.dtype)
-        world.carry_observers(bank, zhat_dot)
+        world.carry_observers(bank, zhat_dot, None if reading.stamp is None else y)
         obs, reward, terminated, truncated, info = self.env.step(applied)
         info.update(
             qp_status=str(result.status[0]),

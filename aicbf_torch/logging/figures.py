@@ -18,6 +18,8 @@ written by :func:`save_figures` as ``<name>.png``:
 ``fig10_delta``        CLF relaxation ``delta`` (Fig. 10)
 ``fig_distances``      true distance per agent against the safety radius
 ``fig_bounds``         robust modes only: the error bounds beside the true errors
+``fig_sensor``         robust modes with a real sensor: the samples, each estimator's estimate and
+                       the rows' bounds beside the true position, velocity and acceleration
 =====================  ==============================================================
 
 A run of ``B > 1`` scenarios (``aicbf run --batch B``) adds two figures of the whole batch, written by
@@ -76,6 +78,7 @@ __all__ = [
     "fig5_trajectories_batch",
     "fig_distances",
     "fig_distances_batch",
+    "fig_sensor",
     "safety_radius",
     "save_comparison",
     "save_figure",
@@ -572,6 +575,67 @@ def fig_bounds(record: SimulationRecord, scenario: int = 0, caption: str | None 
     return _finish(fig, "Error bounds of the robust rows against the true errors", record, caption)
 
 
+def has_sensor_estimates(record: SimulationRecord) -> bool:
+    """Whether the run recorded the robust rows' estimated positions (a robust mode with a real sensor)."""
+    return record.bound_p is not None and bool(torch.isfinite(record.bound_p).any())
+
+
+ESTIMATOR_COLORS = {"difference": "tab:orange", "kalman": "tab:green", "observer": "tab:blue"}
+
+
+def fig_sensor(record: SimulationRecord, scenario: int = 0, caption: str | None = None,
+               agent: int | None = None) -> Figure:
+    """The external agent that came closest to the local one (or ``agent``): its true position, velocity and
+    acceleration (x and y), the samples the controller held, each recorded estimator's estimate, and the band of
+    the rows' bound around the rows' estimate (``+- eps`` on each coordinate encloses the true value wherever the
+    bound on the vector held)."""
+    _check_record(record, scenario)
+    if not has_sensor_estimates(record):
+        raise ValueError("this run recorded no estimated positions (a robust mode with a real sensor records them)")
+    b = scenario
+    i = int(np.argmin(_np(record.distance[:, b]).min(0))) if agent is None else int(agent)
+    name = agent_names(record)[i]
+    t = _np(record.t)
+    pos = list(record.position_indices)
+    vel = [j for j in range(record.z.shape[-1]) if j not in pos]
+    meta = record.meta or {}
+    rows_name = meta.get("estimator") or "rows"
+    truth = {"position": _np(record.z[:, b, i][:, pos]), "velocity": _np(record.z[:, b, i][:, vel]),
+             "acceleration": _np(record.a_true[:, b, i])}
+    estimates = {rows_name: {"position": record.p_hat, "velocity": record.v_hat, "acceleration": record.a_hat}}
+    for other, fields in record.estimators.items():
+        estimates[other] = {"position": fields["p_hat"], "velocity": fields["v_hat"], "acceleration": fields["a_hat"]}
+    bounds = {"position": record.bound_p, "velocity": record.bound_v, "acceleration": record.bound_a}
+    units = {"position": "m", "velocity": "m/s", "acceleration": "m/s^2"}
+    fig = _new_figure((11.0, 7.6))
+    axes = fig.subplots(3, 2, sharex=True)
+    for row, quantity in enumerate(("position", "velocity", "acceleration")):
+        band = _np(bounds[quantity][:, b, i])
+        mid = _np(estimates[rows_name][quantity][:, b, i])
+        for col, axis in enumerate("xy"):
+            ax = axes[row, col]
+            ax.fill_between(t, mid[:, col] - band, mid[:, col] + band, color="tab:blue", alpha=0.15, lw=0,
+                            label=f"{rows_name} +- bound")
+            if quantity == "position" and record.y is not None:
+                ax.plot(t, _np(record.y[:, b, i])[:, col], ".", color="0.55", ms=1.5, label="held samples")
+            ax.plot(t, truth[quantity][:, col], color="black", lw=1.2, label="true")
+            for est, values in estimates.items():
+                ax.plot(t, _np(values[quantity][:, b, i])[:, col], lw=0.9, color=ESTIMATOR_COLORS.get(est, "tab:red"),
+                        ls="-" if est == rows_name else "--", label=est)
+            ax.set_ylabel(f"{quantity} {axis} [{units[quantity]}]")
+            ax.grid(alpha=0.3)
+    held = {q: float(np.mean(_np(getattr(record, f"error_{q[0]}")[:, b, i]) <= _np(bounds[q][:, b, i]) + 1e-9))
+            for q in bounds}
+    axes[0, 0].set_title(f"{name}; bounds held in " + ", ".join(f"{100 * v:.1f} % ({q})" for q, v in held.items())
+                         + " of the recorded samples", fontsize=8, loc="left")
+    axes[0, 1].legend(fontsize=6, loc="upper right")
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    sensor = meta.get("sensor")
+    return _finish(fig, "Samples, estimates and bounds" + (f" ({sensor})" if sensor else ""), record,
+                   caption)
+
+
 FIGURES: dict[str, Callable[..., Figure]] = {
     "fig4_snapshots": fig4_snapshots,
     "fig5_trajectories": fig5_trajectories,
@@ -690,7 +754,8 @@ def save_figures(
     """
     _check_record(record, scenario)
     captions = dict(captions or {})
-    unknown = sorted(set(captions) - set(FIGURE_NAMES) - set(BATCH_FIGURES) - {COMPARISON_NAME, "fig_bounds"})
+    unknown = sorted(set(captions) - set(FIGURE_NAMES) - set(BATCH_FIGURES) - {COMPARISON_NAME, "fig_bounds",
+                                                                                 "fig_sensor"})
     if unknown:
         warnings.warn(f"captions for unknown figures {unknown} are ignored; known: {list(FIGURE_NAMES)}",
                       stacklevel=2)
@@ -702,6 +767,9 @@ def save_figures(
     if has_bounds(record):
         paths["fig_bounds"] = save_figure(fig_bounds(record, scenario, caption=captions.get("fig_bounds")),
                                           out_dir / "fig_bounds.png")
+    if has_sensor_estimates(record):
+        paths["fig_sensor"] = save_figure(fig_sensor(record, scenario, caption=captions.get("fig_sensor")),
+                                          out_dir / "fig_sensor.png")
     if record.batch > 1:
         for name, build in BATCH_FIGURES.items():
             paths[name] = save_figure(build(record, caption=captions.get(name)), out_dir / f"{name}.png")

@@ -100,8 +100,12 @@ def scalar_tags(n_agents: int, n_inputs: int = 2) -> list[str]:
     return tags
 
 
-def _scalar_columns(record: SimulationRecord | SimpleNamespace, b: int) -> dict[str, torch.Tensor]:
-    """``{tag: (K,) float64 tensor}`` for scenario ``b``, in the order of :func:`scalar_tags`.
+def _scalar_columns(record: SimulationRecord | SimpleNamespace, b: int,
+                    measurements: bool = False) -> dict[str, torch.Tensor]:
+    """``{tag: (K,) float64 tensor}`` for scenario ``b``, in the order of :func:`scalar_tags` (then the sensor's
+    tags where ``measurements``: ``sensor/measured/UAV-i/y<j>`` the held samples, ``sensor/true/UAV-i/y<j>`` the
+    true outputs' positions; and, in the robust modes with a real sensor, ``robust/bound_position``,
+    ``robust/error_position``, ``robust/estimate/UAV-i/<axis>`` and the other estimators' bounds and errors).
 
     ``record`` is a :class:`SimulationRecord` or any object with its per-sample fields
     (``(K, B, ...)``), ``x_goal`` and ``position_indices``."""
@@ -145,7 +149,38 @@ def _scalar_columns(record: SimulationRecord | SimpleNamespace, b: int) -> dict[
             v = f64(values[:, b])
             for i in range(v.shape[1]):
                 columns[f"robust/{group}/{_agent(i)}"] = v[:, i]
+    y = getattr(record, "y", None)
+    if measurements and y is not None:
+        held = f64(y[:, b])  # (K, N, p)
+        for i in range(held.shape[1]):
+            for j in range(held.shape[2]):
+                columns[f"sensor/measured/{_agent(i)}/y{j + 1}"] = held[:, i, j]
+            for j, entry in enumerate(ix):
+                columns[f"sensor/true/{_agent(i)}/y{j + 1}"] = z[:, i, entry]
+    bound_p = getattr(record, "bound_p", None)
+    if bound_p is not None and bool(torch.isfinite(bound_p[:, b]).any()):
+        for group, values in (("bound_position", bound_p), ("error_position", record.error_p)):
+            v = f64(values[:, b])
+            for i in range(v.shape[1]):
+                columns[f"robust/{group}/{_agent(i)}"] = v[:, i]
+        p_hat = f64(record.p_hat[:, b])
+        for i in range(p_hat.shape[1]):
+            for j, axis in enumerate("xy"[: p_hat.shape[2]]):
+                columns[f"robust/estimate/{_agent(i)}/{axis}"] = p_hat[:, i, j]
+        vel = [j for j in range(z.shape[-1]) if j not in ix]
+        for name, fields in (getattr(record, "estimators", None) or {}).items():
+            for quantity, truth in (("position", z[..., ix]), ("velocity", z[..., vel])):
+                key = {"position": "p_hat", "velocity": "v_hat"}[quantity]
+                err = torch.linalg.vector_norm(f64(fields[key][:, b]) - truth, dim=-1)
+                bound = f64(fields[f"bound_{quantity[0]}"][:, b])
+                for i in range(err.shape[1]):
+                    columns[f"estimators/{name}/error_{quantity}/{_agent(i)}"] = err[:, i]
+                    columns[f"estimators/{name}/bound_{quantity}/{_agent(i)}"] = bound[:, i]
     return columns
+
+
+def _real_sensor(record: SimulationRecord) -> bool:
+    return (record.meta or {}).get("sensor", "perfect sensor") != "perfect sensor"
 
 
 def _hparam_value(value: object) -> bool | int | float | str:
@@ -317,7 +352,8 @@ def write_tensorboard(
     _check_inputs(figures, hparams, metrics)
     log = EventLog(log_dir)
     try:
-        log.scalars(record.t.detach().to("cpu", torch.float64).tolist(), _scalar_columns(record, scenario))
+        log.scalars(record.t.detach().to("cpu", torch.float64).tolist(),
+                    _scalar_columns(record, scenario, measurements=_real_sensor(record)))
         _finish(log, record, scenario, figures, hparams, metrics)
     finally:
         log.close()
@@ -339,7 +375,7 @@ class LiveEvents:
     """
 
     def __init__(self, log_dirs: Sequence[str | Path], x_goal: torch.Tensor, position_indices: Sequence[int],
-                 flush_every: int = FLUSH_EVERY) -> None:
+                 flush_every: int = FLUSH_EVERY, measurements: bool = False) -> None:
         if isinstance(flush_every, bool) or not isinstance(flush_every, int) or flush_every < 1:
             raise ConfigError(f"the TensorBoard flush interval must be a positive number of steps, got "
                               f"{flush_every!r}; e.g. {FLUSH_EVERY}")
@@ -348,6 +384,7 @@ class LiveEvents:
         self.logs = [EventLog(d, origin=origin) for d in log_dirs]
         self.x_goal = x_goal
         self.position_indices = tuple(position_indices)
+        self.measurements = measurements
         self.written = 0
 
     def __call__(self, times: Sequence[float], samples: Mapping[str, Sequence[torch.Tensor]]) -> None:
@@ -358,7 +395,7 @@ class LiveEvents:
         part = {name: torch.stack(list(values[self.written:])) for name, values in samples.items()}
         view = SimpleNamespace(**part, x_goal=self.x_goal, position_indices=self.position_indices)
         for b, log in enumerate(self.logs):
-            log.scalars(times[self.written:], _scalar_columns(view, b))
+            log.scalars(times[self.written:], _scalar_columns(view, b, measurements=self.measurements))
             log.flush()
         self.written = len(times)
 
@@ -374,8 +411,12 @@ class LiveEvents:
                                        x_goal=self.x_goal, position_indices=self.position_indices)
                 times = record.t[rest].tolist()
                 for b, log in enumerate(self.logs):
-                    log.scalars(times, _scalar_columns(view, b))
+                    log.scalars(times, _scalar_columns(view, b, measurements=self.measurements))
                 self.written = record.t.shape[0]
+            if record.estimators:  # the estimators run beside the rows' one exist only in the finished record
+                for b, log in enumerate(self.logs):
+                    columns = {k: v for k, v in _scalar_columns(record, b).items() if k.startswith("estimators/")}
+                    log.scalars(record.t.tolist(), columns)
             for b, log in enumerate(self.logs):
                 _finish(log, record, b, figures if b == 0 else None, hparams, metrics)
         finally:
@@ -388,4 +429,5 @@ class LiveEvents:
 
 
 _SAMPLE_FIELDS = ("x", "z", "zhat", "weight_norm", "h_true", "h_est", "margin", "distance", "delta", "u", "u_nom",
-                  "qp_status", "bound_v", "bound_a", "error_v", "error_a", "robust_term")
+                  "qp_status", "bound_v", "bound_a", "error_v", "error_a", "robust_term", "bound_p", "error_p", "y",
+                  "p_hat")

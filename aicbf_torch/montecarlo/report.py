@@ -160,3 +160,32 @@ def write_reports(rows: list[dict], modes: list[str], out_dir: str | Path, title
     atomic_write_bytes(out / "montecarlo.md", markdown(doc, title, command).encode())
     plot(doc, out / "montecarlo.png", title)
     return doc
+
+
+def sensors_markdown(docs: dict[str, dict], levels: dict[str, dict], family: str, command: str) -> str:
+    """One table of a family's Monte Carlo under several sensors (``docs``: ``montecarlo.json`` per sensor name):
+    a row per (sensor, mode), the time to goal also as a ratio to the oracle's under the same sensor."""
+    from ..sensing.config import SensorConfig
+
+    lines = [f"### {family} under real sensors", "", f"`{command}`", "",
+             "Bound validity: the fraction of steps at which every bound the rows read (position, velocity, "
+             "acceleration; the margin for `aicbf`) held on the true states, per scenario. RMSE: the root-mean-square "
+             "error on the true states of the velocity and acceleration estimates the rows read (the observers' in the "
+             "estimate modes), median over the scenarios. Held: scenarios whose QP asked for an input beyond "
+             "`controller.u_plausible`, held by the fallback input from then on.", "",
+             "| sensor | mode | collision rate [95% CI] | goal rate | median time to goal [s] | vs oracle | "
+             "bound validity: mean (min) | velocity RMSE [m/s] | acceleration RMSE [m/s²] | held |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, doc in docs.items():
+        sensor = SensorConfig(**{k.split(".", 1)[1]: v for k, v in levels[name].items()})
+        oracle = doc["modes"].get("oracle", {}).get("median_time_to_goal")
+        for mode, a in doc["modes"].items():
+            lo, hi = a["collision_ci95"]
+            t = a["median_time_to_goal"]
+            ratio = "-" if mode == "oracle" or t is None or not oracle else f"{t / oracle:.2f}x"
+            lines.append(
+                f"| {name} ({sensor.describe()}) | {mode} | {100 * a['collision_rate']:.1f} % [{100 * lo:.1f}, "
+                f"{100 * hi:.1f}] | {100 * a['goal_rate']:.1f} % | {_fmt(t)} | {ratio} | {_validity(a)} | "
+                f"{_fmt(a.get('median_velocity_rmse'))} | {_fmt(a.get('median_acceleration_rmse'))} | "
+                f"{a.get('scenarios_held_by_fallback', 0)} |")
+    return "\n".join(lines) + "\n"

@@ -33,7 +33,8 @@ ROW_KEYS = (
     "min_true_distance", "min_true_distance_per_agent", "min_true_h", "min_est_h", "goal_error", "reached_goal",
     "time_to_goal", "goal_blocked_by", "own_barrier_negative_steps", "psi_negative_steps", "margin_validity",
     "margin_validity_full_state", "bound_validity", "qp_failures", "cbf_relaxed_steps", "nonfinite_rows_steps",
-    "max_delta", "est_error_rms", "observer_max_real_eig",
+    "max_delta", "est_error_rms", "observer_max_real_eig", "velocity_rmse", "acceleration_rmse",
+    "implausible_input_steps", "implausible_fallback_steps",
 )
 """The summary keys kept per (seed, mode) in ``results.jsonl``."""
 
@@ -83,9 +84,14 @@ def run_chunk(chunk: Chunk) -> list[dict]:
     else:
         from ..sim.closed_loop import simulate as run
         keys = ROW_KEYS
+    from ..modes import split_mode
+
     torch.set_num_threads(1)
     overrides = dict(chunk.overrides)
-    configs = [get_scenario(chunk.family, seed=s, mode=chunk.mode, T=chunk.T, record_every=chunk.record_every,
+    mode, estimator = split_mode(chunk.mode)
+    if estimator is not None:
+        overrides["robust.estimator"] = estimator
+    configs = [get_scenario(chunk.family, seed=s, mode=mode, T=chunk.T, record_every=chunk.record_every,
                             **overrides) for s in chunk.seeds]
     started = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
@@ -98,7 +104,7 @@ def run_chunk(chunk: Chunk) -> list[dict]:
     for seed, summary in zip(chunk.seeds, result.summaries, strict=True):
         rows.append(dict(run_id=run_id(chunk.family, chunk.T, settings, chunk.mode, seed), family=chunk.family,
                          seed=seed, mode=chunk.mode, T=chunk.T, settings=settings,
-                         metrics={k: summary[k] for k in keys},
+                         metrics={k: summary[k] for k in keys if k in summary},
                          batch_wall_time_s=wall, batch_size=len(chunk.seeds), warnings=notes))
     return rows
 
@@ -230,7 +236,8 @@ def run_montecarlo(
         family: a seeded family (``random``, ``random-N``, ``maneuver``, the swarm families ``swarm-circle-M``,
             ``swarm-crossing-M``, ``swarm-random-M``; each also ``/full-output``).
         seeds: the seeds to run.
-        modes: the modes to run each seed in (from :data:`aicbf_torch.scenarios.MODES`).
+        modes: the modes to run each seed in (from :data:`aicbf_torch.scenarios.MODES`; a robust mode may name
+            its estimator, ``raicbf:kalman``, :func:`aicbf_torch.modes.split_mode`).
         T: the duration of every run [s] (default :func:`default_T`).
         overrides: dotted settings applied to every scenario (not ``RESERVED`` ones); a rerun into the
             same folder resumes only rows of the same family, ``T`` and settings.
@@ -239,7 +246,8 @@ def run_montecarlo(
             at most 250 per run).
         record_every: record decimation of each run (metrics use every step).
     """
-    from ..scenarios import MODES, family_of
+    from ..modes import split_mode
+    from ..scenarios import family_of
 
     seeds = list(dict.fromkeys(int(s) for s in seeds))  # each seed and mode once, in the given order
     modes = list(dict.fromkeys(modes))
@@ -247,9 +255,10 @@ def run_montecarlo(
     if family_of(family) is None:
         raise ConfigError(f"{family!r} is not a seeded family; use random, random-N, maneuver or maneuver-N, or "
                           "swarm-circle-M, swarm-crossing-M, swarm-random-M (each also /full-output)")
-    unknown = [m for m in modes if m not in MODES]
-    if unknown or not modes:
-        raise ConfigError(f"unknown mode(s) {unknown}; valid modes: {', '.join(MODES)}")
+    if not modes:
+        raise ConfigError("no modes given; e.g. --modes oracle,raicbf")
+    for m in modes:
+        split_mode(m)
     if backend not in BACKENDS:
         raise ConfigError(f"backend {backend!r} is unknown; valid: {', '.join(BACKENDS)}")
     if int(workers) != workers or workers < 1:
@@ -266,7 +275,7 @@ def run_montecarlo(
     overrides = {**MONTECARLO_DEFAULTS, **(overrides or {})}
     from ..scenarios import get_scenario
 
-    get_scenario(family, seed=int(seeds[0]), mode=modes[0], T=T, **overrides)  # refuse bad settings up front
+    get_scenario(family, seed=int(seeds[0]), mode=split_mode(modes[0])[0], T=T, **overrides)  # refuse bad settings
     wanted = {run_id(family, T, overrides, m, s) for m in modes for s in seeds}
     from ..sweeps.runner import stop_on_signals
 

@@ -37,6 +37,8 @@ def aggregate(rows: list[dict]) -> dict:
     reached = sum(1 for r in rows if r["metrics"]["reached_goal"])
     times = [r["metrics"]["time_to_goal"] for r in rows if r["metrics"]["time_to_goal"] is not None]
     validity = [r["metrics"]["bound_validity"] for r in rows if r["metrics"]["bound_validity"] is not None]
+    v_rmse = [r["metrics"]["velocity_rmse"] for r in rows if r["metrics"].get("velocity_rmse") is not None]
+    a_rmse = [r["metrics"]["acceleration_rmse"] for r in rows if r["metrics"].get("acceleration_rmse") is not None]
     return {
         "scenarios": n,
         "collisions": collided,
@@ -55,4 +57,8 @@ def aggregate(rows: list[dict]) -> dict:
         "qp_failures": sum(r["metrics"]["qp_failures"] for r in rows),
         "relaxed_steps": sum(r["metrics"]["cbf_relaxed_steps"] for r in rows),
         "blocked_goals": sum(1 for r in rows if r["metrics"]["goal_blocked_by"]),
+        "median_velocity_rmse": statistics.median(v_rmse) if v_rmse else None,
+        "median_acceleration_rmse": statistics.median(a_rmse) if a_rmse else None,
+        "scenarios_held_by_fallback": sum(1 for r in rows if r["metrics"].get("implausible_fallback_steps")),
+        "scenarios_with_implausible_inputs": sum(1 for r in rows if r["metrics"].get("implausible_input_steps")),
     }

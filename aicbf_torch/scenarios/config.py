@@ -18,6 +18,7 @@ from ..laws.config import LawConfig
 from ..modes import MODES, PAPER_MODES, ROBUST_MODES
 from ..observers.bank import ObserverBank
 from ..observers.config import ObserverConfig
+from ..sensing.config import SensorConfig
 from .coerce import coerce_setting, describe
 
 __all__ = ["MODES", "PAPER_MODES", "ROBUST_MODES", "ExternalConfig", "ScenarioConfig", "parse_value"]
@@ -105,6 +106,8 @@ class ScenarioConfig:
         learning: train the observers online (false: they run with their initial weights).
         controller: the safety controller (:class:`~aicbf_torch.control.config.ControllerConfig`).
         robust: the bounds of the robust modes (:class:`~aicbf_torch.control.config.RobustConfig`).
+        sensor: what the controller reads of the external outputs (:class:`~aicbf_torch.sensing.SensorConfig`;
+            the defaults are the perfect sensor).
     """
 
     name: str = "custom"
@@ -134,6 +137,7 @@ class ScenarioConfig:
     learning: bool = True
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     robust: RobustConfig = field(default_factory=RobustConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -152,6 +156,8 @@ class ScenarioConfig:
         _check_device_name(self.device)
         self._check_local_state()
         self._check_external()
+        self.sensor.steps(self.dt)
+        self.sensor.check_channels(len(self.observer.C))
 
     def _check_external(self) -> None:
         """At least one external agent, with one goal each (a swarm config allows none)."""
@@ -198,13 +204,20 @@ class ScenarioConfig:
                               device=self.device, module=module)
 
     def controller_config(self) -> ControllerConfig:
-        """The controller settings with the barrier the mode selects."""
+        """The controller settings with the barrier the mode selects and the ``auto`` settings resolved
+        (``on_implausible``, ``hold_margin``: by the sensor and the mode)."""
         barrier = self.controller.barrier
         if self.mode in ROBUST_MODES:
             barrier = "position_hocbf"
         elif barrier in PAPER_MODES or self.mode == "none":
             barrier = "cbf" if self.mode == "oracle" else self.mode
-        return dataclasses.replace(self.controller, barrier=barrier)
+        perfect = self.sensor.perfect
+        implausible, hold = self.controller.on_implausible, self.controller.hold_margin
+        if implausible == "auto":
+            implausible = "warn" if perfect else "fallback"
+        if hold == "auto":
+            hold = "on" if self.mode == "oracle" and not perfect else "off"
+        return dataclasses.replace(self.controller, barrier=barrier, on_implausible=implausible, hold_margin=hold)
 
     @property
     def safety_barrier_name(self) -> str:
@@ -295,7 +308,8 @@ def _revalidate(cfg: ScenarioConfig) -> ScenarioConfig:
     """Re-run the dataclasses' validation after in-place edits."""
     controller = ControllerConfig(**dataclasses.asdict(cfg.controller))
     robust = RobustConfig(**dataclasses.asdict(cfg.robust))
-    return dataclasses.replace(cfg, controller=controller, robust=robust)
+    sensor = SensorConfig(**dataclasses.asdict(cfg.sensor))
+    return dataclasses.replace(cfg, controller=controller, robust=robust, sensor=sensor)
 
 
 def _json_default(value: Any) -> Any:

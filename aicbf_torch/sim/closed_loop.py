@@ -2,12 +2,15 @@
 
 Each control step of length ``dt``:
 
-1. measures ``y = C z`` of every external agent (checked: shape, NaN, Inf);
+1. measures ``y = C z`` of every external agent through the sensor (:mod:`aicbf_torch.sensing`: noise, sample
+   rate, delay, dropouts; checked: shape, NaN, Inf);
 2. estimates ``y'`` and runs the observers' law (Algorithm 1's inner loop included);
 3. builds the barrier rows from the estimates and the margin ``|ytilde| / sqrt(gamma)`` and solves
    the CLF-CBF QP (eq. 38), one per scenario;
 4. holds ``u`` and the weights, and integrates local agent, external agents and observers
-   jointly with RK4 (the observers see the continuous output ``C z(t)`` inside the step).
+   jointly with RK4 (with the perfect sensor the observers see the continuous output ``C z(t)`` inside the
+   step and start from the configured estimates; with a real one they see the held sample and start from
+   the first one).
 
 Safety is judged on the true states: the record holds the true position distances and the
 barrier evaluated on the true states with no margin (``h_true``).
@@ -46,7 +49,8 @@ from ..laws.derivatives import OutputDerivative
 from ..modes import ROBUST_MODES
 from ..observers.bank import ObserverBank
 from ..resources import check_resources
-from .metrics import RunningMetrics
+from ..sensing import Reading, Sensor, stream_seed
+from .metrics import RunningMetrics, distances_inside
 from .record import SimulationRecord
 from .robust import RobustSignals, RobustSource, TrueStateSource
 from .signals import SignalSource
@@ -73,6 +77,7 @@ class Simulation:
     x_goal: torch.Tensor  # (B, n)
     drop_margin: bool = False
     configs: list[ScenarioConfig] | None = None  # per-scenario configs of a batch of distinct scenarios
+    sensor: Sensor | None = None  # what the controller reads of the outputs (None: the perfect sensor)
 
     def run(self, progress: bool = False) -> SimulationResult:
         return run_simulation(self, progress=progress)
@@ -194,7 +199,46 @@ def build_simulation(
         x_goal=x_goal,
         drop_margin=config.drops_margin,
         configs=list(scenarios) if scenarios is not None else None,
+        sensor=build_sensor(config, scenarios, like=x0),
     )
+
+
+def build_sensor(config: ScenarioConfig, scenarios: Sequence[ScenarioConfig] | None, like: torch.Tensor,
+                 batch: int | None = None) -> Sensor:
+    """The run's :class:`~aicbf_torch.sensing.Sensor`: one noise stream per scenario, seeded by ``sensor.seed``
+    and the scenario's seed (and its copy index among ``batch`` copies of one scenario)."""
+    if scenarios is not None:
+        seeds = [stream_seed(config.sensor.seed, s.seed, 0) for s in scenarios]
+    else:
+        seeds = [stream_seed(config.sensor.seed, config.seed, b) for b in range(batch or config.batch)]
+    return Sensor(config.sensor, config.dt, seeds, like=like)
+
+
+def read_outputs(sim: Simulation, k: int, y_true: torch.Tensor, y_rate: torch.Tensor | None,
+                 scenarios: int | None = None) -> tuple[Reading, torch.Tensor | None]:
+    """What the controller reads at step ``k``: the sensor's :class:`~aicbf_torch.sensing.Reading` of the true
+    outputs ``y_true (B, N, p)`` (checked for shape, NaN and Inf) and the law's output-derivative estimate
+    (``y_rate`` the true ``C z'``, read only by the ``exact`` estimator). With a real sensor, the first reading
+    also sets the observers' initial estimates, ``zhat(0) = C^+ y(0)``. ``scenarios``: the sensor's batch when
+    the outputs' leading dimension holds several observers per scenario (a swarm)."""
+    bank = sim.bank
+    if sim.sensor is None:
+        reading = Reading(y_true)
+    elif scenarios is not None and scenarios != y_true.shape[0]:
+        folded = sim.sensor.read(k, y_true.reshape(scenarios, -1, *y_true.shape[1:]))
+        reading = Reading(folded.y.reshape(y_true.shape),
+                          None if folded.stamp is None else folded.stamp.reshape(y_true.shape[:-1]),
+                          None if folded.fresh is None else folded.fresh.reshape(y_true.shape[:-1]))
+    else:
+        reading = sim.sensor.read(k, y_true)
+    y = reading.y
+    bank.check_measurement(y)
+    if k == 0 and reading.stamp is not None:
+        bank.reset(y @ bank.C_pinv.T)
+    y_dot = sim.derivative.update(y, y_rate, stamp=reading.stamp) if sim.derivative is not None else None
+    if y_dot is not None:
+        bank.check_finite("output derivative y_dot", y_dot)
+    return reading, y_dot
 
 
 _EXTERNAL_GAINS = ("kp", "kv", "drag", "swirl", "maneuver_amp", "maneuver_freq", "maneuver_phase")
@@ -275,6 +319,8 @@ def prepare(sim: Simulation) -> LoopParts:
     controller.reset()
     if sim.derivative is not None:
         sim.derivative.reset()
+    if sim.sensor is not None:
+        sim.sensor.reset()
     plant = Plant(local, external, bank, cfg.integrator, cfg.dt)
     barrier = controller.barrier
     uses_margin = barrier.produces_rows and barrier.uses_margin and not sim.drop_margin
@@ -283,12 +329,13 @@ def prepare(sim: Simulation) -> LoopParts:
     if cfg.mode in ROBUST_MODES:
         robust = RobustSource(mode=cfg.mode, bank=bank, settings=cfg.robust,
                               position_indices=controller.config.position_indices,
-                              velocity_indices=controller.config.velocity_indices, dt=cfg.dt)
+                              velocity_indices=controller.config.velocity_indices, dt=cfg.dt,
+                              sensor=cfg.sensor, config=cfg)
         uses_margin = False
     else:
         signals = SignalSource(mode=cfg.mode, bank=bank, external=external, relative_degree=barrier.relative_degree,
                                gamma=controller.config.gamma, dt=cfg.dt, use_margin=uses_margin,
-                               margin_rate=controller.config.margin_rate)
+                               margin_rate=controller.config.margin_rate, held_input=not cfg.sensor.perfect)
         needs_rates = sim.law is not None and barrier.relative_degree == 2 and cfg.mode != "oracle"
         control = ControlHalf(bank=bank, law=sim.law, signals=signals, rows=controller.rows_module(),
                               nominal=controller.nominal, safety_barrier=sim.safety_barrier,
@@ -384,6 +431,8 @@ def control_step(
     u_nom: torch.Tensor | None = None,
     section: StepTimer | _NoTimer | None = None,
     timer: StepTimer | None = None,
+    reading: Reading | None = None,
+    k: int = 0,
 ) -> tuple[ControlStep, tuple]:
     """One control step of the run: the law's update, the observers' rates, the rows and the QP.
 
@@ -400,6 +449,8 @@ def control_step(
         u_nom: nominal inputs ``(B, m)`` replacing the controller's (a policy's action through a safety filter).
         section: the loop's step timer (sections ``control`` and ``qp``).
         timer: the step timer whose QP hook sees every QP's inputs.
+        reading: the sensor's reading ``y`` came from (its samples' times, for the robust estimators).
+        k: the step's index.
 
     Returns:
         the :class:`ControlStep` and the history for the next step.
@@ -426,7 +477,7 @@ def control_step(
     if zhat_dot is None:
         zhat_dot = bank.rates(bank.zhat, y)  # (B, N, n)
     zhat = bank.zhat.clone()
-    rsig = parts.robust(y, z, z_dot)
+    rsig = parts.robust(y, z, z_dot, reading=reading, t=float(t), k=k)
     result = controller.step_robust(x, rsig, u_nom=u_nom)
     margin = estimation_margin(y - zhat @ bank.C.T, controller.config.gamma)  # (B, N)
     objective = law_result.objective_before if law_result is not None else torch.zeros_like(margin)
@@ -462,7 +513,11 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
         iterator = tqdm(iterator, desc=f"{cfg.name} [{cfg.mode}]", unit="step", leave=False)
     vel_sel = list(controller.config.velocity_indices)
     unbounded = x.new_full((cfg.batch, cfg.n_agents), math.nan)  # (B, N): no robust bound in this mode
-    bounds = (unbounded,) * 5
+    bounds = (unbounded,) * 7
+    k_pos = len(controller.config.position_indices)
+    no_estimate = x.new_full((cfg.batch, cfg.n_agents, k_pos), math.nan)
+    estimates = (no_estimate,) * 3
+    shadows: dict[str, dict[str, list[torch.Tensor]]] = {}
     history: tuple = (None, None)
     per_scenario_nonfinite = torch.zeros(cfg.batch, dtype=torch.long)
     implausible = torch.zeros(cfg.batch, dtype=torch.long, device=x.device)  # (B,) steps with |u_i| > u_plausible
@@ -472,30 +527,40 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
     for k in iterator:
         with section("measure"):
             tt = torch.tensor(t, dtype=x.dtype, device=x.device)
-            y = z @ CT  # (B, N, p)
             z_dot = external(z, tt)
-            bank.check_measurement(y)
-            y_dot = sim.derivative.update(y, z_dot @ CT) if sim.derivative is not None else None
-            if y_dot is not None:
-                bank.check_finite("output derivative y_dot", y_dot)
-        step, history = control_step(sim, parts, x, z, z_dot, y, y_dot, tt, history, section=section, timer=timer)
+            reading, y_dot = read_outputs(sim, k, z @ CT, z_dot @ CT)
+            y = reading.y  # (B, N, p)
+            held = None if reading.stamp is None else y
+        step, history = control_step(sim, parts, x, z, z_dot, y, y_dot, tt, history, section=section, timer=timer,
+                                     reading=reading, k=k)
         result, zhat, zhat_dot = step.result, step.zhat, step.zhat_dot
         margin, objective, h_true, distance = step.margin, step.objective, step.h_true, step.distance
         if step.robust is not None:
             rsig = step.robust
+            err_p = torch.linalg.vector_norm(z[..., pos] - rsig.p, dim=-1)  # (B, N)
             err_v = torch.linalg.vector_norm(z[..., vel_sel] - rsig.v_hat, dim=-1)  # (B, N)
             err_a = torch.linalg.vector_norm(z_dot[..., vel_sel] - rsig.a_hat, dim=-1)  # (B, N)
-            metrics.update_bounds(err_v <= rsig.eps_v + 1e-9, err_a <= rsig.eps_a + 1e-9, rsig.model_predictor)
+            metrics.update_bounds(err_v <= rsig.eps_v + 1e-9, err_a <= rsig.eps_a + 1e-9, rsig.model_predictor,
+                                  None if rsig.eps_p is None else err_p <= rsig.eps_p + 1e-9)
             # the rows' worst-case terms: -eps_a in psi' and -eps_v (psi) and -k1 eps_v (psi') through a(psi)
             gains = controller.alpha1.gain + getattr(controller.class_k, "gain", 1.0)
-            bounds = (rsig.eps_v, rsig.eps_a, err_v, err_a, rsig.eps_a + gains * rsig.eps_v)
+            bounds = (rsig.eps_v, rsig.eps_a, err_v, err_a, rsig.eps_a + gains * rsig.eps_v,
+                      unbounded if rsig.eps_p is None else rsig.eps_p, unbounded if rsig.eps_p is None else err_p)
+            estimates = (rsig.p, rsig.v_hat, rsig.a_hat)
+        elif cfg.mode == "oracle":  # its rows read the true states
+            err_p = err_v = err_a = torch.zeros_like(distance)
+        else:
+            err_p = torch.linalg.vector_norm(z[..., pos] - zhat[..., pos], dim=-1)
+            err_v = torch.linalg.vector_norm(z[..., vel_sel] - zhat[..., vel_sel], dim=-1)
+            err_a = torch.linalg.vector_norm(z_dot[..., vel_sel] - zhat_dot[..., vel_sel], dim=-1)
+        metrics.update_estimates(torch.stack([err_p, err_v, err_a]))
         with section("metrics"):
             u = result.u
             h_est = result.h if controller.barrier.produces_rows and result.h is not None else h_true
             status = result.status_code.to(x.device)
             if result.nonfinite is not None:
                 per_scenario_nonfinite += result.nonfinite.cpu()
-            implausible += u.abs().amax(-1) > u_plausible
+            implausible += result.implausible if result.implausible is not None else u.abs().amax(-1) > u_plausible
             metrics.update(z=z, zhat=zhat, margin=margin, h_true=h_true, h_est=h_est, distance=distance,
                            status=result.status_code, pos=pos,
                            delta=result.delta, t=t, error_entries=parts.error_entries,
@@ -522,10 +587,23 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
                     error_v=bounds[2],
                     error_a=bounds[3],
                     robust_term=bounds[4],
+                    bound_p=bounds[5],
+                    error_p=bounds[6],
+                    y=y,
+                    p_hat=estimates[0],
+                    v_hat=estimates[1],
+                    a_hat=estimates[2],
+                    a_true=z_dot[..., vel_sel],
                 )
                 for name in RECORDED_TENSORS:
                     rec[name].append(sample[name])
                 rec_t.append(t)
+                if step.robust is not None:
+                    for name, other in step.robust.others.items():
+                        store = shadows.setdefault(name, {q: [] for q in SHADOW_FIELDS})
+                        for q, value in zip(SHADOW_FIELDS, (other.p, other.v_hat, other.a_hat, other.eps_p,
+                                                            other.eps_v, other.eps_a), strict=True):
+                            store[q].append(value)
             if on_samples is not None and (k % samples_every == 0 or k == steps):
                 on_samples(rec_t, rec)
             if k % cfg.weight_snapshot_every == 0 or k == steps:
@@ -536,8 +614,15 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
             if k == steps:
                 break
         with section("integrate"):
-            x, z, zhat_next = parts.integrate(x, z, bank.zhat, u, tt, z_dot, zhat_dot)
+            x_next, z_next, zhat_next = parts.integrate(x, z, bank.zhat, u, tt, z_dot, zhat_dot, held)
             bank.zhat.copy_(zhat_next)
+        with section("metrics"):
+            t_next = torch.tensor(t + cfg.dt, dtype=x.dtype, device=x.device)
+            inside = distances_inside(x[:, pos], x_next[:, pos], sim.local(x, u)[:, pos], sim.local(x_next, u)[:, pos],
+                                      z[..., pos], z_next[..., pos], z_dot[..., pos],
+                                      external(z_next, t_next)[..., pos], cfg.dt)
+            metrics.update_inside(inside, t)
+        x, z = x_next, z_next
         t = (k + 1) * cfg.dt
     wall = time.perf_counter() - started
     record = SimulationRecord(
@@ -547,22 +632,37 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
         weights=torch.stack(weights),
         x_goal=sim.x_goal.clone(),
         position_indices=tuple(pos),
+        estimators={name: {q: torch.stack(v) for q, v in store.items()} for name, store in shadows.items()},
         meta=dict(
             scenario=cfg.name,
             mode=cfg.mode,
             barrier=controller.barrier.name,
             safety_radius=cfg.safety_radius,
             r_min=controller.config.r_min,
+            sensor=cfg.sensor.describe(),
+            estimator=cfg.robust.resolved_estimator(cfg.mode) if cfg.mode in ROBUST_MODES else None,
             dt=cfg.dt,
             T=cfg.T,
             agent_names=cfg.external.names or [f"UAV-{i + 1}" for i in range(cfg.n_agents)],
         ),
     )
     summaries = metrics.summaries(cfg, record, wall_time_s=wall, configs=sim.configs, uses_margin=parts.uses_margin)
+    handled = controller.config.on_implausible == "fallback"
     for summary, count, wild in zip(summaries, per_scenario_nonfinite.tolist(), implausible.tolist(), strict=True):
         summary["nonfinite_rows_steps"] = int(count)
         summary["implausible_input_steps"] = int(wild)
-    if bool((implausible > 0).any()):
+        summary["implausible_fallback_steps"] = int(wild) if handled else 0
+    if bool((implausible > 0).any()) and handled:
+        warnings.warn(
+            f"the QP's input exceeded controller.u_plausible = {u_plausible:g} in {int(implausible.sum())} "
+            "scenario-step(s), where the fallback input was applied instead (controller.on_implausible = "
+            "'fallback'; implausible_fallback_steps in the summary): the rows asked for inputs no vehicle has, "
+            "typically an observer driven by sensor noise (lower law.alpha, law.derivative='filtered', "
+            "law.sigma or law.w_max hold it)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    elif bool((implausible > 0).any()):
         warnings.warn(
             f"the QP's input exceeded controller.u_plausible = {u_plausible:g} in "
             f"{int(implausible.sum())} scenario-step(s) (implausible_input_steps in the summary); without an "
@@ -594,8 +694,17 @@ RECORDED = (
     "error_v",
     "error_a",
     "robust_term",
+    "bound_p",
+    "error_p",
+    "y",
+    "p_hat",
+    "v_hat",
+    "a_hat",
+    "a_true",
 )
 RECORDED_TENSORS = RECORDED[1:]
+SHADOW_FIELDS = ("p_hat", "v_hat", "a_hat", "bound_p", "bound_v", "bound_a")
+"""What the record keeps of each estimator run beside the rows' one (:attr:`SimulationRecord.estimators`)."""
 
 
 def simulate(

@@ -27,8 +27,11 @@ class RunningMetrics:
         self.psi_negative = torch.zeros(batch, dtype=torch.long, device=like.device)
         self.bound_steps = 0
         self.max_real_eig = torch.full((batch, n_agents), -math.inf, **opts)
+        self.valid_p = torch.zeros(batch, n_agents, **opts)
         self.valid_v = torch.zeros(batch, n_agents, **opts)
         self.valid_a = torch.zeros(batch, n_agents, **opts)
+        self.position_bounded = False
+        self.sq_estimate = torch.zeros(3, batch, n_agents, **opts)  # position, velocity, acceleration errors^2
         self.model_a = torch.zeros(batch, n_agents, **opts)
         self.safety_radius = float(safety_radius)
         self.first_collision = torch.full((batch, n_agents), math.inf, **opts)  # first time below the radius
@@ -96,25 +99,46 @@ class RunningMetrics:
             return dict(bound_validity=float(self.margin_valid[b].mean() / self.steps) if uses_margin else None)
         v = _bound_fraction(self.valid_v[b], self.bound_steps)
         a = _bound_fraction(self.valid_a[b], self.bound_steps)
-        return dict(
+        out = dict(
             bound_validity=float(min(min(v), min(a))),
             bound_validity_velocity=v,
             bound_validity_acceleration=a,
             model_predictor_fraction=_bound_fraction(self.model_a[b], self.bound_steps),
         )
+        if self.position_bounded:
+            p = _bound_fraction(self.valid_p[b], self.bound_steps)
+            out.update(bound_validity=float(min(min(p), min(v), min(a))), bound_validity_position=p)
+        return out
 
     def update_stability(self, jacobian: torch.Tensor) -> None:
         """Fold in the observers' linearisation ``A_c + dN/dzhat`` ``(B, N, n, n)``: its largest real eigenvalue."""
         eig = torch.linalg.eigvals(jacobian.detach()).real.amax(-1).to(self.max_real_eig.dtype)  # (B, N)
         torch.maximum(self.max_real_eig, eig, out=self.max_real_eig)
 
-    def update_bounds(self, valid_v: torch.Tensor, valid_a: torch.Tensor, model: torch.Tensor) -> None:
+    def update_bounds(self, valid_v: torch.Tensor, valid_a: torch.Tensor, model: torch.Tensor,
+                      valid_p: torch.Tensor | None = None) -> None:
         """Fold one step of the robust modes' bounds in: whether each held on the true states ``(B, N)``
-        and whether the learned observer model was the acceleration predictor."""
+        (``valid_p``: the position bound's, where the positions are estimated) and whether the learned observer
+        model was the acceleration predictor."""
         self.valid_v += valid_v
         self.valid_a += valid_a
         self.model_a += model
+        if valid_p is not None:
+            self.valid_p += valid_p
+            self.position_bounded = True
         self.bound_steps += 1
+
+    def update_estimates(self, errors: torch.Tensor) -> None:
+        """Fold in the errors on the true states of the estimates the controller read, ``(3, B, N)``: position,
+        velocity and acceleration (their root-mean-square over the run is ``estimate_rmse``)."""
+        self.sq_estimate += errors.square()
+
+    def update_inside(self, distance: torch.Tensor, t: float) -> None:
+        """Fold in the true pair distances ``(B, N)`` inside an integration step that began at ``t`` (their least
+        over the step): the distances and collisions are judged on the continuous trajectory."""
+        torch.minimum(self.min_distance, distance, out=self.min_distance)
+        newly = (distance < self.safety_radius) & torch.isinf(self.first_collision)
+        self.first_collision.masked_fill_(newly, t)
 
     def summaries(self, cfg, record, wall_time_s: float, configs: list | None = None,
                   uses_margin: bool = True) -> list[dict]:
@@ -165,6 +189,7 @@ class RunningMetrics:
                     margin_validity_full_state=float(self.margin_valid_full[b].mean() / self.steps),
                     **self._bound_summary(b, uses_margin),
                     observer_max_real_eig=self.max_real_eig[b].tolist(),
+                    **self._estimate_summary(b),
                     goal_blocked_by=[names[i] for i in blocked_goals(cfgs[b], pos)],
                     time_to_goal=time_to_goal(record, b, cfg.goal_tolerance),
                     collision_causes=collision_causes(record, b, self.first_collision[b].tolist(), names),
@@ -176,6 +201,16 @@ class RunningMetrics:
                 )
             )
         return out
+
+
+    def _estimate_summary(self, b: int) -> dict:
+        """``estimate_rmse`` (per agent) and ``velocity_rmse``, ``acceleration_rmse`` (over the agents) of the
+        estimates the controller's rows read, on the true states."""
+        rms = (self.sq_estimate[:, b] / max(self.steps, 1)).sqrt()  # (3, N)
+        names = ("position", "velocity", "acceleration")
+        total = (self.sq_estimate[:, b].mean(-1) / max(self.steps, 1)).sqrt()
+        return dict(estimate_rmse={n: rms[i].tolist() for i, n in enumerate(names)},
+                    velocity_rmse=float(total[1]), acceleration_rmse=float(total[2]))
 
 
 def _bound_fraction(count: torch.Tensor, steps: int) -> list[float]:
@@ -225,3 +260,25 @@ def collision_causes(record, b: int, first_collision: list[float], names: list[s
                          acceleration_bound=float(record.bound_a[k, b, i]))
         out.append(cause)
     return out
+
+
+INSIDE = (0.25, 0.5, 0.75)
+"""The fractions of an integration step at which the pair distances are judged besides its ends."""
+
+
+def distances_inside(p0: torch.Tensor, p1: torch.Tensor, v0: torch.Tensor, v1: torch.Tensor, q0: torch.Tensor,
+                     q1: torch.Tensor, w0: torch.Tensor, w1: torch.Tensor, dt: float) -> torch.Tensor:
+    """``(B, N)``: the least true pair distance inside one step, on the cubic Hermite interpolants of the local
+    positions ``p (B, k)`` with their rates ``v`` and the external positions ``q (B, N, k)`` with rates ``w``, at
+    the start (``0``) and the end (``1``) of the step (its error is of the step's fourth order)."""
+    d0 = p0[:, None] - q0  # (B, N, k)
+    d1 = p1[:, None] - q1
+    r0 = (v0[:, None] - w0) * dt
+    r1 = (v1[:, None] - w1) * dt
+    least = None
+    for s in INSIDE:
+        h00, h10 = 2 * s ** 3 - 3 * s ** 2 + 1, s ** 3 - 2 * s ** 2 + s
+        h01, h11 = -2 * s ** 3 + 3 * s ** 2, s ** 3 - s ** 2
+        dist = torch.linalg.vector_norm(h00 * d0 + h10 * r0 + h01 * d1 + h11 * r1, dim=-1)
+        least = dist if least is None else torch.minimum(least, dist)
+    return least

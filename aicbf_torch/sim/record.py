@@ -36,6 +36,13 @@ class SimulationRecord:
             robust_term: what the bounds cost each row, ``eps_a + (k1 + k) eps_v`` (subtracted from the
             row's input-free part, with ``k1``, ``k`` the inner and outer class-K gains; the bounded
             curvature term can cost a little more).
+        bound_p, error_p: ``(K, B, N)`` the bound on the estimated external positions' errors and the true
+            error (robust modes with a real sensor; NaN elsewhere).
+        y: ``(K, B, N, p)`` the samples the controller held (the sensor's output; ``C z`` for the perfect sensor).
+        p_hat, v_hat, a_hat: ``(K, B, N, k)`` the robust rows' position, velocity and acceleration estimates
+            (NaN in the other modes); a_true: the external agents' true accelerations.
+        estimators: the estimators run beside the rows' one (``robust.compare_estimators``): name ->
+            ``{"p_hat", "v_hat", "a_hat", "bound_p", "bound_v", "bound_a"}`` shaped as above.
     """
 
     t: torch.Tensor
@@ -62,6 +69,14 @@ class SimulationRecord:
     error_v: torch.Tensor | None = None
     error_a: torch.Tensor | None = None
     robust_term: torch.Tensor | None = None
+    bound_p: torch.Tensor | None = None
+    error_p: torch.Tensor | None = None
+    y: torch.Tensor | None = None
+    p_hat: torch.Tensor | None = None
+    v_hat: torch.Tensor | None = None
+    a_hat: torch.Tensor | None = None
+    a_true: torch.Tensor | None = None
+    estimators: dict = field(default_factory=dict)
 
     @property
     def batch(self) -> int:
@@ -76,10 +91,12 @@ class SimulationRecord:
         kwargs = {}
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name in ("t", "weight_t", "position_indices", "meta"):
+            if f.name in ("t", "weight_t", "position_indices", "meta") or value is None:
                 kwargs[f.name] = value
             elif f.name == "x_goal":
                 kwargs[f.name] = value[b : b + 1]
+            elif f.name == "estimators":
+                kwargs[f.name] = {k: {q: t[:, b : b + 1] for q, t in v.items()} for k, v in value.items()}
             else:
                 kwargs[f.name] = value[:, b : b + 1]
         return SimulationRecord(**kwargs)

@@ -21,12 +21,19 @@ used, and the prior ``ahat = 0``, ``eps_a = a_max`` whenever both envelopes exce
 where the observer model was chosen (with positions only, law (19) leaves the model's velocity rows
 unadapted, so the hold usually wins). Every bound's validity on the true states is counted by the
 simulator.
+
+That is the source with a perfect sensor (``robust.estimator`` ``observer``, the default of ``raicbf``, or
+``difference``, which drops the model predictor). With a real sensor (:mod:`aicbf_torch.sensing`), or with
+``robust.estimator = "kalman"``, the positions are estimated too: an estimator of :mod:`aicbf_torch.estimators`
+gives position, velocity and acceleration predictors from the held samples, and a
+:class:`~aicbf_torch.estimators.Calibrator` bounds each at the declared ``robust.risk``; the rows then read
+the estimated positions with their bound ``eps_p``.
 """
 
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -34,6 +41,7 @@ import torch
 from ..exceptions import ConfigError
 from ..modes import ROBUST_MODES
 from ..observers.bank import ObserverBank
+from ..sensing.sensor import Reading
 
 PREDICTORS = ("model", "hold")
 """``raicbf``'s acceleration predictors: the learned observer model at the measured state, and the hold of the
@@ -42,9 +50,10 @@ last measured acceleration; per agent and step the one with the smaller learned 
 
 @dataclass
 class RobustSignals:
-    """``p (B, N, k)`` measured positions; ``v_hat``, ``a_hat (B, N, k)``; ``eps_v``, ``eps_a (B, N)``;
-    ``model_predictor (B, N)`` bool: the learned observer model was the chosen acceleration predictor
-    (``raicbf``; elsewhere the hold of the measured acceleration, or the prior bound)."""
+    """``p (B, N, k)`` measured (or, with ``eps_p``, estimated) positions; ``v_hat``, ``a_hat (B, N, k)``;
+    ``eps_v``, ``eps_a (B, N)``; ``model_predictor (B, N)`` bool: the learned observer model was the chosen
+    acceleration predictor (``raicbf``; elsewhere the hold of the measured acceleration, the filter's, zero,
+    or the prior bound); ``eps_p (B, N)`` the position estimates' bound (``None``: measured exactly)."""
 
     p: torch.Tensor
     v_hat: torch.Tensor
@@ -52,6 +61,8 @@ class RobustSignals:
     eps_v: torch.Tensor
     eps_a: torch.Tensor
     model_predictor: torch.Tensor
+    eps_p: torch.Tensor | None = None
+    others: dict = field(default_factory=dict)  # name -> RobustSignals of the estimators run beside this one
 
 
 def _selector(C: np.ndarray, indices: tuple[int, ...]) -> np.ndarray | None:
@@ -73,10 +84,12 @@ class RobustSource:
         position_indices: the position entries of the external agents' state.
         velocity_indices: the velocity entries of the external agents' state.
         dt: the control step.
+        sensor: the sensor's settings (:class:`~aicbf_torch.sensing.SensorConfig`; ``None``: perfect).
+        config: the scenario config (the learned observer estimator's observer and law settings).
     """
 
     def __init__(self, *, mode: str, bank: ObserverBank, settings, position_indices: tuple[int, ...],
-                 velocity_indices: tuple[int, ...], dt: float) -> None:
+                 velocity_indices: tuple[int, ...], dt: float, sensor=None, config=None) -> None:
         if mode not in ROBUST_MODES:
             raise ConfigError(f"RobustSource mode {mode!r}; valid: {', '.join(ROBUST_MODES)}")
         C = bank.C.detach().cpu().double().numpy()
@@ -91,12 +104,18 @@ class RobustSource:
         self.Mv = None if Mv is None else torch.as_tensor(Mv, **opts)
         self.mode, self.bank, self.s, self.dt = mode, bank, settings, float(dt)
         self._history = max(1, int(round(settings.window / dt)))  # residuals the envelope remembers
-        if mode == "raicbf" and settings.warmup > self._history:
+        self.pos, self.vel = list(position_indices), list(velocity_indices)
+        self.estimator_name = settings.resolved_estimator(mode)
+        self.predictors = PREDICTORS if self.estimator_name == "observer" else ("hold",)
+        self.sampled = sensor is not None and (not sensor.perfect or self.estimator_name == "kalman")
+        if mode == "raicbf" and not self.sampled and settings.warmup > self._history:
             raise ConfigError(
                 f"robust.warmup = {settings.warmup} residuals cannot fit the window of {settings.window} s "
                 f"({self._history} samples at dt = {dt}); raise robust.window or lower robust.warmup"
             )
-        self.pos, self.vel = list(position_indices), list(velocity_indices)
+        self.sensor, self.config = sensor, config
+        if self.sampled and config is None:
+            raise ConfigError("the robust rows' estimators need the scenario config (config=...)")
         self.reset()
 
     def reset(self) -> None:
@@ -104,6 +123,15 @@ class RobustSource:
         self._v_last: torch.Tensor | None = None
         self._prediction: dict[str, torch.Tensor] = {}
         self._residuals: dict[str, deque[torch.Tensor]] = {k: deque(maxlen=self._history) for k in PREDICTORS}
+        if self.sampled:
+            names = [self.estimator_name]
+            if self.s.compare_estimators:
+                names += [n for n in ESTIMATOR_CHOICES if n != self.estimator_name]
+            paths = {n: CalibratedEstimator(n, mode=self.mode, bank=self.bank, settings=self.s, sensor=self.sensor,
+                                            config=self.config, Mp=self.Mp, Mv=self.Mv, k=len(self.pos), dt=self.dt)
+                     for n in names}
+            self.path = paths.pop(self.estimator_name)
+            self.others = paths
 
     def _model_acceleration(self, z_m: torch.Tensor) -> torch.Tensor:
         """``[A (z_m - zref) + N(z_m)]_vel`` ``(B, N, k)``: the observer field at the measured state, where its
@@ -119,9 +147,12 @@ class RobustSource:
             return (self._p[2] - 2 * self._p[1] + self._p[0]) / (self.dt * self.dt)
         return None
 
-    def __call__(self, y: torch.Tensor, z: torch.Tensor | None = None,
-                 z_dot: torch.Tensor | None = None) -> RobustSignals:
-        """The signals of one step from the outputs ``y (B, N, p)`` (``z``, ``z_dot`` are not read)."""
+    def __call__(self, y: torch.Tensor, z: torch.Tensor | None = None, z_dot: torch.Tensor | None = None, *,
+                 reading: Reading | None = None, t: float = 0.0, k: int = 0) -> RobustSignals:
+        """The signals of one step from the outputs ``y (B, N, p)`` (``z``, ``z_dot`` are not read); with a
+        real sensor from its ``reading`` at step ``k``, time ``t``."""
+        if self.sampled:
+            return self._sampled(reading if reading is not None else Reading(y), t, k)
         s, dt = self.s, self.dt
         p = y @ self.Mp.T  # (B, N, k)
         zeros = p.new_zeros(p.shape[:-1])  # (B, N)
@@ -149,7 +180,7 @@ class RobustSource:
             # (its mean over the step would need the state at the next sample)
             self._prediction = dict(predictions)
             best_bound, best_pred, best_model = a_max, a_hat, chosen_model
-            for name in PREDICTORS:
+            for name in self.predictors:
                 hist = self._residuals[name]
                 if len(hist) < s.warmup or name not in predictions:
                     continue
@@ -167,6 +198,95 @@ class RobustSource:
         else:
             eps_v = torch.full_like(zeros, s.v0_max)
         return RobustSignals(p, v, a_hat, eps_v, eps_a, chosen_model)
+
+    def _sampled(self, reading: Reading, t: float, k: int) -> RobustSignals:
+        """The estimator's signals with calibrated bounds (the module docstring's real-sensor path)."""
+        y = reading.y
+        if reading.stamp is None:  # the perfect sensor: a fresh exact sample every step
+            reading = Reading(y, y.new_full(y.shape[:-1], t), torch.ones(y.shape[:-1], dtype=torch.bool,
+                                                                          device=y.device))
+        signals = self.path(reading, t, k)
+        signals.others = {name: path(reading, t, k) for name, path in self.others.items()}
+        return signals
+
+
+RISK_SHARES = {"p": 0.1, "v": 0.45, "a": 0.45}
+"""How the declared risk is shared among the bounds: the position's bound costs the rows least (a centimetre of
+radius), so it takes the smallest share; velocity and acceleration split the rest."""
+
+
+def bound_risk(risk: float, name: str, predictors: int) -> float:
+    """The share of the declared ``risk`` of the bound ``name``: :data:`RISK_SHARES` of position (``p``), velocity
+    (``v``) and acceleration, the acceleration's split again over its ``predictors`` (the rows read the tightest,
+    so any may be the one they read): by the union bound the bounds the rows read hold together with
+    probability at least ``1 - risk``."""
+    if name in ("p", "v"):
+        return risk * RISK_SHARES[name]
+    return risk * RISK_SHARES["a"] / max(predictors, 1)
+
+
+ESTIMATOR_CHOICES = ("difference", "kalman", "observer")
+"""The estimators ``robust.estimator`` names (``auto`` resolves to one of them)."""
+
+
+class CalibratedEstimator:
+    """One estimator of :mod:`aicbf_torch.estimators` with its :class:`~aicbf_torch.estimators.Calibrator`:
+    each call takes in a reading and gives the rows' :class:`RobustSignals`, every bound at the declared risk
+    and, in ``raicbf``, the acceleration predictor with the tightest bound per agent (the prior ``ahat = 0``,
+    ``eps_a = robust.a_max`` where none beats it; ``rcbf`` always the prior)."""
+
+    def __init__(self, name: str, *, mode: str, bank: ObserverBank, settings, sensor, config, Mp: torch.Tensor,
+                 Mv: torch.Tensor | None, k: int, dt: float) -> None:
+        from ..estimators import ESTIMATORS, Calibrator, EstimatorContext
+
+        C = bank.C
+        sigma_y = C.new_tensor(sensor.sigmas).expand(C.shape[0]).square()  # (p,)
+
+        def channel_sigma(M: torch.Tensor | None) -> torch.Tensor | None:
+            return None if M is None else ((M * sigma_y) @ M.T).diagonal().sqrt()
+
+        every, delay = sensor.steps(dt)
+        like = bank.zhat
+        ctx = EstimatorContext(Mp=Mp, Mv=Mv, sigma_p=channel_sigma(Mp), sigma_v=channel_sigma(Mv), dt=dt,
+                               period=every * dt, settings=settings, config=config, bank=bank, like=like)
+        self.name, self.settings = name, settings
+        self.estimator = ESTIMATORS.get(name)(ctx)
+        names = {"p": "p", "v": "v"}
+        if mode == "raicbf":
+            names.update({a: "a" for a in self.estimator.accelerations})
+        weight = None
+        if Mv is not None:
+            sp, sv = ctx.sigma_p.square().mean(), ctx.sigma_v.square().mean()
+            weight = float(sp / sv) if float(sv) > 0 else 1.0
+        self.calibrator = Calibrator(names, batch=bank.batch, agents=bank.n_agents, k=k, dt=dt, every=every,
+                                     delay=delay, risk={n: bound_risk(settings.risk, n, len(names) - 2) for n in names},
+                                     lag=settings.hindsight,
+                                     window=settings.window, warmup=settings.warmup, step=settings.risk_gain,
+                                     velocity_weight=weight, noise=float(ctx.sigma_p.square().sum()), like=like)
+        self.last_estimate = None
+
+    def __call__(self, reading: Reading, t: float, k: int) -> RobustSignals:
+        self.estimator.update(reading, t)
+        est = self.estimator.estimate(t)
+        p_meas, v_meas = self.estimator.measured(reading)
+        cal = self.calibrator
+        cal.observe(k, p_meas, v_meas, reading.stamp, reading.fresh)
+        components = {"p": est.p, "v": est.v}
+        components.update({name: est.accelerations[name] for name in cal.names if name not in ("p", "v")})
+        bounds = {name: cal.bound(name, c, t) for name, c in components.items()}
+        a_hat = torch.zeros_like(est.p.value)
+        eps_a = torch.full_like(bounds["p"], self.settings.a_max)
+        chosen_model = torch.zeros_like(eps_a, dtype=torch.bool)
+        for name in components:
+            if name in ("p", "v"):
+                continue
+            better = bounds[name] < eps_a
+            eps_a = torch.where(better, bounds[name], eps_a)
+            a_hat = torch.where(better.unsqueeze(-1), components[name].value, a_hat)
+            chosen_model = torch.where(better, torch.full_like(better, name == "model"), chosen_model)
+        cal.record(k, components, bounds)
+        self.last_estimate = est
+        return RobustSignals(est.p.value, est.v.value, a_hat, bounds["v"], eps_a, chosen_model, eps_p=bounds["p"])
 
 
 class TrueStateSource:
@@ -186,8 +306,8 @@ class TrueStateSource:
     def reset(self) -> None:
         """Nothing to forget (the signals are read afresh every step)."""
 
-    def __call__(self, y: torch.Tensor, z: torch.Tensor | None = None,
-                 z_dot: torch.Tensor | None = None) -> RobustSignals:
+    def __call__(self, y: torch.Tensor, z: torch.Tensor | None = None, z_dot: torch.Tensor | None = None,
+                 **_: object) -> RobustSignals:
         """The signals from the true states ``z (B, N, n)`` and their rates ``z_dot (B, N, n)``."""
         if z is None or z_dot is None:
             raise ConfigError("the oracle's signals read the true states: pass z and z_dot")

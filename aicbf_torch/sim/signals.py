@@ -152,6 +152,9 @@ class SignalSource(nn.Module):
         dt: the control step.
         use_margin: ``False`` gives a zero margin (``cbf`` mode, or a barrier without margin).
         margin_rate: ``False`` drops the margin's rates (``ControllerConfig.margin_rate``).
+        held_input: the observers hold a real sensor's sample over the step: their input does not change until
+            the next sample, so ``zhat''`` takes ``y' = 0`` (the derivative of the sampled observer between
+            samples; the law still learns from its estimate of ``y'``).
     """
 
     def __init__(
@@ -165,8 +168,10 @@ class SignalSource(nn.Module):
         dt: float,
         use_margin: bool,
         margin_rate: bool,
+        held_input: bool = False,
     ) -> None:
         super().__init__()
+        self.held_input = held_input
         self.oracle = mode == "oracle"
         self.acceleration, self.truth = ObserverAcceleration(bank), TrueAcceleration(external)
         self.second_order = relative_degree == 2
@@ -204,7 +209,9 @@ class SignalSource(nn.Module):
             return BarrierSignals(z, z_dot, zdd, zeros, rate, rate), history
         zdd = None
         if self.second_order:
-            if y_dot is None:
+            if self.held_input:
+                y_dot = torch.zeros_like(y)
+            elif y_dot is None:
                 y_dot = zhat_dot @ self.acceleration.bank.C.T
             zdd = self.acceleration(zhat, y, zhat_dot, y_dot, param_rates)
         if not self.use_margin:

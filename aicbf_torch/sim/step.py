@@ -46,10 +46,13 @@ class Plant(nn.Module):
         self.takes_k1 = _accepts_k1(self.step_fn)
         self.dt = float(dt)
 
-    def field(self, t: torch.Tensor, state: tuple[torch.Tensor, ...], u: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """``(x', z', zhat')`` with ``u (B, m)`` held."""
+    def field(self, t: torch.Tensor, state: tuple[torch.Tensor, ...], u: torch.Tensor,
+              y_held: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
+        """``(x', z', zhat')`` with ``u (B, m)`` held; the observers read ``y_held (B, N, p)`` (a real sensor's
+        held sample) or, when it is ``None``, the continuous output ``C z``."""
         x, z, zhat = state
-        return self.local(x, u), self.external(z, t), self.bank.field(zhat, z @ self.bank.C.T)
+        y = z @ self.bank.C.T if y_held is None else y_held
+        return self.local(x, u), self.external(z, t), self.bank.field(zhat, y)
 
     def forward(
         self,
@@ -60,13 +63,15 @@ class Plant(nn.Module):
         t: torch.Tensor,
         z_dot: torch.Tensor,
         zhat_dot: torch.Tensor,
+        y_held: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(x, z, zhat)`` one step ``dt`` later from ``x (B, n)``, ``z``, ``zhat (B, N, n)``, ``u (B, m)``
-        and the time ``t ()``; ``z_dot`` and ``zhat_dot`` are this sample's rates (the first stage)."""
+        and the time ``t ()``; ``z_dot`` and ``zhat_dot`` are this sample's rates (the first stage);
+        ``y_held (B, N, p)`` the sample the observers hold over the step (``None``: the continuous ``C z``)."""
         k1 = (self.local(x, u), z_dot, zhat_dot) if self.takes_k1 else None
 
         def fn(tt: torch.Tensor, state: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
-            return self.field(tt, state, u)
+            return self.field(tt, state, u, y_held)
 
         if self.takes_k1:
             return self.step_fn(fn, t, (x, z, zhat), self.dt, k1=k1)

@@ -55,7 +55,7 @@ from ..dynamics.local import LOCAL_MODELS
 from ..exceptions import ConfigError
 from ..modes import ROBUST_MODES
 from ..resources import check_device
-from .closed_loop import ControlStep, Simulation, control_step, differing_setting, prepare
+from .closed_loop import ControlStep, Simulation, build_sensor, control_step, differing_setting, prepare, read_outputs
 from .integrators import INTEGRATORS
 from .robust import TrueStateSource
 from .swarm_metrics import SwarmMetrics, SwarmRecord
@@ -131,17 +131,20 @@ class SwarmPlant(nn.Module):
     def external_rate(self, e: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         return self.external(e, t) if self.external is not None else torch.zeros_like(e)
 
-    def field(self, t: torch.Tensor, state: tuple[torch.Tensor, ...], u: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def field(self, t: torch.Tensor, state: tuple[torch.Tensor, ...], u: torch.Tensor,
+              y_held: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
         x, e, zhat = state
-        z = gather_neighbours(x, e, self.index)
-        return self.local(x, u), self.external_rate(e, t), self.bank.field(zhat, z @ self.bank.C.T)
+        y = gather_neighbours(x, e, self.index) @ self.bank.C.T if y_held is None else y_held
+        return self.local(x, u), self.external_rate(e, t), self.bank.field(zhat, y)
 
     def forward(self, x: torch.Tensor, e: torch.Tensor, zhat: torch.Tensor, u: torch.Tensor, t: torch.Tensor,
-                e_dot: torch.Tensor, zhat_dot: torch.Tensor) -> tuple[torch.Tensor, ...]:
+                e_dot: torch.Tensor, zhat_dot: torch.Tensor,
+                y_held: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
+        """One step; ``y_held (B M, N, p)`` the sample the observers hold (``None``: the continuous outputs)."""
         k1 = (self.local(x, u), e_dot, zhat_dot)
 
         def fn(tt: torch.Tensor, state: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
-            return self.field(tt, state, u)
+            return self.field(tt, state, u, y_held)
 
         return self.step_fn(fn, t, (x, e, zhat), self.dt, k1=k1)
 
@@ -159,8 +162,9 @@ class SwarmController(SafetyController):
                checked: bool = False) -> QPResult:
         s = self.share
         if s is not None and rows.num_rows:
+            s = s.repeat_interleave(rows.vertices, dim=-1) if rows.vertices > 1 else s
             rows = BarrierRows(rows.h, rows.Lf_h * s, rows.Lg_h, rows.LF_h * s, rows.margin_term * s,
-                               rows.class_k_term * s, rows.psi)
+                               rows.class_k_term * s, rows.psi, rows.vertices)
         return super()._solve(x, rows, clf_terms, u_nom, checked)
 
 
@@ -300,7 +304,8 @@ def build_swarm(config: SwarmConfig, *, scenarios: Sequence[SwarmConfig] | None 
     neighbours = NeighbourDynamics(local, external_rows, index, B, local.input_dim, x0).to(**tensor)
     sim = Simulation(config=flat, local=local, external=neighbours, bank=bank, law=law if cfg.learning else None,
                      derivative=derivative, controller=controller, safety_barrier=safety_barrier, x0=x0, z0=z0,
-                     x_goal=x_goal, drop_margin=cfg.drops_margin)
+                     x_goal=x_goal, drop_margin=cfg.drops_margin,
+                     sensor=build_sensor(cfg, scenarios, like=x0, batch=B))
     plant = SwarmPlant(local, external_true, bank, index, cfg.integrator, cfg.dt)
     return Swarm(config=cfg, sim=sim, plant=plant, neighbours=neighbours, index=index, x0=x0, x_goal=x_goal, e0=e0,
                  configs=list(scenarios) if scenarios is not None else None)
@@ -369,6 +374,7 @@ class SwarmLoop:
                                     record_estimates=record_estimates)
         self.gen = torch.Generator().manual_seed(cfg.seed) if cfg.swarm.unstick > 0 else None
         self.history: tuple = (None, None)
+        self.held: torch.Tensor | None = None  # the sample the observers hold over the step (a real sensor's)
         self.k, self.t = 0, 0.0
         self.last: ControlStep | None = None
 
@@ -379,12 +385,10 @@ class SwarmLoop:
         bank, controller, x = sim.bank, sim.controller, self.x
         tt = torch.tensor(self.t, dtype=x.dtype, device=x.device)
         z = gather_neighbours(x, self.e, swarm.index)  # (B M, N, n): every agent's observed agents
-        y = z @ bank.C.T
         z_dot = swarm.neighbours(z, tt)
-        bank.check_measurement(y)
-        y_dot = sim.derivative.update(y, z_dot @ bank.C.T) if sim.derivative is not None else None
-        if y_dot is not None:
-            bank.check_finite("output derivative y_dot", y_dot)
+        reading, y_dot = read_outputs(sim, self.k, z @ bank.C.T, z_dot @ bank.C.T, scenarios=swarm.batch)
+        y = reading.y
+        self.held = None if reading.stamp is None else y
         if self.turn is not None:
             self._aim(x)
         u_nom = None
@@ -394,7 +398,8 @@ class SwarmLoop:
                 kick = (torch.rand(x.shape[0], controller.dynamics.input_dim, generator=self.gen,
                                    dtype=torch.float64) * 2 - 1).to(x) * swarm.config.swarm.unstick
                 u_nom = controller.nominal(x) + kick * at_rest[:, None].to(x)
-        step, self.history = control_step(sim, self.parts, x, z, z_dot, y, y_dot, tt, self.history, u_nom=u_nom)
+        step, self.history = control_step(sim, self.parts, x, z, z_dot, y, y_dot, tt, self.history, u_nom=u_nom,
+                                          reading=reading, k=self.k)
         self.metrics.update(k=self.k, t=self.t, x=x, e=self.e, z=z, zhat=step.zhat, result=step.result,
                             own_barrier=controller.barrier)
         self.last = step
@@ -426,7 +431,8 @@ class SwarmLoop:
         swarm, bank, step = self.swarm, self.swarm.sim.bank, self.last
         tt = torch.tensor(self.t, dtype=self.x.dtype, device=self.x.device)
         e_dot = swarm.plant.external_rate(self.e, tt)
-        self.x, self.e, zhat_next = swarm.plant(self.x, self.e, bank.zhat, step.result.u, tt, e_dot, step.zhat_dot)
+        self.x, self.e, zhat_next = swarm.plant(self.x, self.e, bank.zhat, step.result.u, tt, e_dot, step.zhat_dot,
+                                                self.held)
         bank.zhat.copy_(zhat_next)
         swarm.neighbours.held.copy_(step.result.u)
         self.k += 1
