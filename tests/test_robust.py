@@ -18,6 +18,20 @@ from aicbf_torch.sim import robust as robust_module
 F64 = torch.float64
 
 
+def _true_psi(x, f, g, u, p, v, a, k1):
+    """``(distance, psi, psi')`` of the true pair barrier of a planar UAV ``x (B, 4)`` under ``u (B, 2)`` and
+    external agents at ``p``, ``v``, ``a (B, N, 2)`` (``r_min = 0.5``, inner gain ``k1``)."""
+    d = x[:, None, :2] - p
+    dist = d.norm(dim=-1)
+    nu = d / dist.unsqueeze(-1)
+    r = x[:, None, 2:] - v
+    acc = (f + torch.einsum("bnm,bm->bn", g, u))[:, None, 2:]
+    tangential = r - nu * (nu * r).sum(-1, keepdim=True)
+    psi = (nu * r).sum(-1) + k1 * (dist - 0.5)
+    psi_dot = tangential.square().sum(-1) / dist + (nu * (acc - a)).sum(-1) + k1 * (nu * r).sum(-1)
+    return dist, psi, psi_dot
+
+
 def test_robust_row_lower_bounds_the_true_derivative_of_psi():
     """For any true (v, a) within the bounds, the robust row's value is <= the true psi' + a(psi)."""
     gen = torch.Generator().manual_seed(0)
@@ -40,14 +54,7 @@ def test_robust_row_lower_bounds_the_true_derivative_of_psi():
         da = torch.randn(B, N, 2, generator=gen, dtype=F64)
         da = da / da.norm(dim=-1, keepdim=True) * eps_a.unsqueeze(-1) * torch.rand(B, N, 1, generator=gen, dtype=F64)
         v, a = v_hat + dv, a_hat + da
-        d = x[:, None, :2] - p
-        dist = d.norm(dim=-1)
-        nu = d / dist.unsqueeze(-1)
-        r = x[:, None, 2:] - v
-        acc = (f + torch.einsum("bnm,bm->bn", g, u))[:, None, 2:]
-        tangential = r - nu * (nu * r).sum(-1, keepdim=True)
-        psi = (nu * r).sum(-1) + k1 * (dist - 0.5)
-        psi_dot = tangential.square().sum(-1) / dist + (nu * (acc - a)).sum(-1) + k1 * (nu * r).sum(-1)
+        _, psi, psi_dot = _true_psi(x, f, g, u, p, v, a, k1)
         assert bool((rows.psi <= psi + 1e-12).all())
         assert bool((rows.residual(u) <= psi_dot + k * psi + 1e-9).all())
 
@@ -170,14 +177,7 @@ def test_rows_with_estimated_positions_lower_bound_the_true_derivative_of_psi():
     for _ in range(30):
         p, v, a = p_hat + inside(eps_p), v_hat + inside(eps_v), a_hat + inside(eps_a)
         u = torch.randn(B, 2, generator=gen, dtype=F64) * 3
-        d = x[:, None, :2] - p
-        dist = d.norm(dim=-1)
-        nu = d / dist.unsqueeze(-1)
-        r = x[:, None, 2:] - v
-        acc = (f + torch.einsum("bnm,bm->bn", g, u))[:, None, 2:]
-        tangential = r - nu * (nu * r).sum(-1, keepdim=True)
-        psi = (nu * r).sum(-1) + k1 * (dist - 0.5)
-        psi_dot = tangential.square().sum(-1) / dist + (nu * (acc - a)).sum(-1) + k1 * (nu * r).sum(-1)
+        dist, psi, psi_dot = _true_psi(x, f, g, u, p, v, a, k1)
         least = rows.residual(u).reshape(B, N, 3).amin(-1)
         assert bool((rows.per_agent(rows.h) <= dist - 0.5 + 1e-12).all())
         assert bool((rows.per_agent(rows.psi) <= psi + 1e-12).all())

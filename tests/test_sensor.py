@@ -110,6 +110,7 @@ def test_bad_sensor_settings_are_refused_with_the_fix(setting, value, message):
         get_scenario("random", **{setting: value})
 
 
+@pytest.mark.slow
 def test_the_calibrated_bounds_hold_at_the_declared_risk_on_the_true_states():
     """raicbf with a 5 mm, 100 Hz sensor at robust.risk = 0.01: on a seeded batch of unseen scenarios the bounds
     on position, velocity and acceleration all held together in at least 1 - risk of the scenario-agent-steps."""
@@ -180,6 +181,7 @@ def test_a_swarm_runs_under_a_real_sensor():
     assert summary["collisions"] == [] and math.isfinite(summary["min_pair_distance"])
 
 
+@pytest.mark.slow
 def test_the_sampled_data_margin_keeps_the_oracles_psi_in_its_set():
     """Unseen maneuver seed 885 (perfect sensor): with the input held over each step the oracle's psi drifts below
     zero and the pair comes within the safety radius; the hold margin keeps psi >= 0 and the pair apart."""

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import torch
 
+from ..exceptions import ConfigError
 from .class_k import ClassK, LinearClassK
 from .lie import BarrierRows
 
@@ -152,7 +153,7 @@ def _estimated_position_rows(x, f, g, f_jacobian, p_hat, v_hat, a_hat, eps_v, ep
     """The rows with estimated positions (module docstring): three per agent, agent-major, ``(B, 3 N)``."""
     k = len(pos)
     if k != 2:
-        raise ValueError(f"the robust rows with estimated positions need planar positions (2 entries), got {k}; "
+        raise ConfigError(f"the robust rows with estimated positions need planar positions (2 entries), got {k}; "
                          "use a perfect sensor (sensor.sigma = 0, no rate, delay or dropout) for other dimensions")
     d = x[:, None, pos] - p_hat  # (B, N, 2)
     dist = torch.sqrt((d * d).sum(-1).clamp_min(norm_eps * norm_eps))  # (B, N)

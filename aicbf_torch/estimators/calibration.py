@@ -11,7 +11,8 @@ Each bound is ``eps(t) = (1 + lambda) * tail * max(recent residuals / scale) * s
 of the last ``robust.window`` seconds of scores, in units of the estimator's own error scale (its covariance,
 so that the bound follows the estimate's lead and the filter's transients), extrapolated from the quantile a
 maximum of that many scores reaches to the bound's own (``tail``, as a Gaussian error's would grow) and
-inflated by ``lambda``. ``lambda`` tracks the declared risk: after every scored step it moves by
+inflated by ``lambda``, and no lower than the references' own noise at the bound's quantile (what the checks can
+resolve). ``lambda`` tracks the declared risk: after every scored step it moves by
 ``robust.risk_gain * (miss - risk)``, where ``miss`` says whether the residual exceeded the bound the rows
 actually used, widened by the reference's own noise (the quantile tracker of conformal PID control,
 Angelopoulos, Candes and Tibshirani 2023, in the spirit of adaptive conformal inference, Gibbs and Candes
@@ -143,11 +144,6 @@ CHECK_PERIOD = 0.02
 """How often [s] the hindsight references judge the estimates (each check judges every control step since the
 last; a sensor slower than that is checked at each of its samples)."""
 
-FLOOR = 0.25
-"""The reference's noise is taken out of a residual down to half of it (a quarter of its square): no bound
-claims more than the later samples can resolve."""
-
-
 class Calibrator:
     """Bounds of named components at a declared risk (see the module docstring).
 
@@ -200,7 +196,7 @@ class Calibrator:
         self.memory = float(window)
         self.arrivals = int(math.ceil(window / (self.stride * dt))) + 2  # score maxima kept per agent
         self.score_max = torch.zeros(C, batch, agents, self.arrivals, **opts)
-        self.score_noise = torch.zeros(C, batch, agents, self.arrivals, **opts)  # the references' own, at the max
+        self.score_noise = torch.zeros(C, batch, agents, self.arrivals, **opts)  # z times the references' noise
         self.score_time = torch.full((C, batch, agents, self.arrivals), -math.inf, **opts)
         self._slot = torch.zeros(C, batch, agents, dtype=torch.long, device=like.device)
         self.behind = [self.widths[q] - self.delay for q in self.names.values()]  # how far the judged times lag
@@ -288,7 +284,9 @@ class Calibrator:
         recent = self.score_time[c] >= t - self.behind[c] - self.memory
         base = torch.where(recent, self.score_max[c], 0.0).amax(-1)
         tail = self.tails[c][self.count[c].clamp(max=self.per_memory)]
-        calibrated = (1.0 + self.inflation[c]) * tail * base * component.scale
+        # no bound below what the checks can resolve: the references' own noise at the bound's quantile
+        resolution = (self.score_noise[c] * recent).sum(-1) / recent.sum(-1).clamp_min(1)
+        calibrated = torch.maximum((1.0 + self.inflation[c]) * tail * base, resolution) * component.scale
         ready = (self.count[c] >= self.warmup) & recent.any(-1)
         return torch.where(ready, calibrated, component.prior)
 

@@ -39,7 +39,7 @@ class DifferenceEstimator(Estimator):
         self.p, self.stamp = p, reading.stamp
         self.positions.update(p, reading.stamp)
         self.v = self.positions.rate if v is None else v
-        self.v_known = self.positions._known if v is None else torch.ones_like(reading.fresh)
+        self.v_known = self.positions.known if v is None else torch.ones_like(reading.fresh)
         self.velocities.update(self.v, torch.where(self.v_known, reading.stamp, -math.inf))
 
     def estimate(self, t: float) -> Estimate:
@@ -55,7 +55,6 @@ class DifferenceEstimator(Estimator):
         prior_p = torch.where(known, self.z * sp + 0.5 * s.a_max * tau ** 2, self.z * self.sp + s.v0_max * tau)
         prior_v = torch.where(known, self.z * sv + s.a_max * (0.5 * span + tau), torch.full_like(tau, s.v0_max))
         ones = torch.ones_like(tau)
-        hold_ready = self.velocities.rate is not None and self.velocities._known is not None
-        hold = self.velocities.rate if hold_ready else torch.zeros_like(p)
+        hold = self.velocities.rate if self.velocities.rate is not None else torch.zeros_like(p)
         accelerations = {"hold": Component(hold, ones, torch.full_like(tau, math.inf))}
         return Estimate(Component(p, sp, prior_p), Component(v, sv, prior_v), accelerations)

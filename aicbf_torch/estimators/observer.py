@@ -29,11 +29,12 @@ import dataclasses
 
 import torch
 
+from ..exceptions import ConfigError
 from ..observers.bank import ObserverBank
 from ..observers.config import DEFAULT_POLES
 from .base import ESTIMATORS, Estimate, Estimator, gaussian_factor
 from .calibration import Component
-from .kalman import AxisKalman, _variances, estimate_from_state, filter_prior, process_noise
+from .kalman import AxisKalman, _variances, block_scale, estimate_from_state, filter_prior, process_noise
 
 KINEMATIC_LEAK = 0.1
 """``e`` [1/s] of the learned observer's linear part ``[[-e I, I], [0, -e I]]``."""
@@ -61,7 +62,7 @@ class ObserverEstimator(Estimator):
         self.vel = list(cfg.controller.velocity_indices)
         n = len(cfg.observer.A)
         if len(self.pos) + len(self.vel) != n:
-            raise ValueError(f"the learned observer estimator needs a state of positions and velocities only; the "
+            raise ConfigError(f"the learned observer estimator needs a state of positions and velocities only; the "
                              f"external state has {n} entries, {len(self.pos)} positions and {len(self.vel)} "
                              "velocities")
         r_p, r_v = _variances(ctx)
@@ -117,13 +118,12 @@ class ObserverEstimator(Estimator):
         x, P = self.aided.at(t, accel=accel)
         a_model = self.model_acceleration(x[..., 0], x[..., 1])
         xt, Pt = self.teacher.at(t)
-        sa = Pt[..., 2, 2].sum(-1).clamp_min(0.0).sqrt()
-        ones = torch.ones_like(sa)
+        sa = block_scale(Pt, 2)  # the teacher's acceleration scale: the information the samples hold
         extra = {"model": Component(a_model, sa, torch.full_like(sa, float("inf"))),
                  "filter": Component(xt[..., 2], sa, self.z * sa)}
         est = estimate_from_state(x, P, self.z, self.ctx.settings.a_max, with_filter=False, **extra)
         # until calibrated, trust the model no further than the teacher: its bound plus the two estimates' gap
         for i, c in ((0, est.p), (1, est.v)):
             gap = torch.linalg.vector_norm(x[..., i] - xt[..., i], dim=-1)
-            c.prior = self.z * Pt[..., i, i].sum(-1).clamp_min(0.0).sqrt() + gap
+            c.prior = self.z * block_scale(Pt, i) + gap
         return est

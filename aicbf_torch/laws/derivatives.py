@@ -74,6 +74,11 @@ class SampleDifferences:
         """Whether every entry has a difference."""
         return self._known is not None and bool(self._known.all())
 
+    @property
+    def known(self) -> torch.Tensor | None:
+        """``(B, N)`` bool: the entries that have a difference (``None`` before the first sample)."""
+        return self._known
+
 
 @DERIVATIVES.register("finite_difference")
 class FiniteDifference(OutputDerivative):

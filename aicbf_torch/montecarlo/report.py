@@ -172,10 +172,11 @@ def sensors_markdown(docs: dict[str, dict], levels: dict[str, dict], family: str
              "acceleration; the margin for `aicbf`) held on the true states, per scenario. RMSE: the root-mean-square "
              "error on the true states of the velocity and acceleration estimates the rows read (the observers' in the "
              "estimate modes), median over the scenarios. Held: scenarios whose QP asked for an input beyond "
-             "`controller.u_plausible`, held by the fallback input from then on.", "",
+             "`controller.u_plausible`, held by the fallback input from then on. Farthest: the largest distance of "
+             "the local UAV from its destination in any scenario (it starts 6.8 m from it).", "",
              "| sensor | mode | collision rate [95% CI] | goal rate | median time to goal [s] | vs oracle | "
-             "bound validity: mean (min) | velocity RMSE [m/s] | acceleration RMSE [m/s²] | held |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "bound validity: mean (min) | velocity RMSE [m/s] | acceleration RMSE [m/s²] | held | farthest [m] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, doc in docs.items():
         sensor = SensorConfig(**{k.split(".", 1)[1]: v for k, v in levels[name].items()})
         oracle = doc["modes"].get("oracle", {}).get("median_time_to_goal")
@@ -187,5 +188,5 @@ def sensors_markdown(docs: dict[str, dict], levels: dict[str, dict], family: str
                 f"| {name} ({sensor.describe()}) | {mode} | {100 * a['collision_rate']:.1f} % [{100 * lo:.1f}, "
                 f"{100 * hi:.1f}] | {100 * a['goal_rate']:.1f} % | {_fmt(t)} | {ratio} | {_validity(a)} | "
                 f"{_fmt(a.get('median_velocity_rmse'))} | {_fmt(a.get('median_acceleration_rmse'))} | "
-                f"{a.get('scenarios_held_by_fallback', 0)} |")
+                f"{a.get('scenarios_held_by_fallback', 0)} | {_fmt(a.get('max_goal_distance'))} |")
     return "\n".join(lines) + "\n"

@@ -34,7 +34,7 @@ ROW_KEYS = (
     "time_to_goal", "goal_blocked_by", "own_barrier_negative_steps", "psi_negative_steps", "margin_validity",
     "margin_validity_full_state", "bound_validity", "qp_failures", "cbf_relaxed_steps", "nonfinite_rows_steps",
     "max_delta", "est_error_rms", "observer_max_real_eig", "velocity_rmse", "acceleration_rmse",
-    "implausible_input_steps", "implausible_fallback_steps",
+    "implausible_input_steps", "implausible_fallback_steps", "max_goal_distance",
 )
 """The summary keys kept per (seed, mode) in ``results.jsonl``."""
 

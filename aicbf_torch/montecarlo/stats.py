@@ -60,5 +60,7 @@ def aggregate(rows: list[dict]) -> dict:
         "median_velocity_rmse": statistics.median(v_rmse) if v_rmse else None,
         "median_acceleration_rmse": statistics.median(a_rmse) if a_rmse else None,
         "scenarios_held_by_fallback": sum(1 for r in rows if r["metrics"].get("implausible_fallback_steps")),
+        "max_goal_distance": max((r["metrics"]["max_goal_distance"] for r in rows
+                                  if r["metrics"].get("max_goal_distance") is not None), default=None),
         "scenarios_with_implausible_inputs": sum(1 for r in rows if r["metrics"].get("implausible_input_steps")),
     }

@@ -166,6 +166,7 @@ class RunningMetrics:
                     batch_index=b,
                     goal_error=goal_error,
                     reached_goal=goal_error <= cfg.goal_tolerance,
+                    max_goal_distance=float((record.x[:, b, pos] - record.x_goal[b, pos]).norm(dim=-1).max()),
                     safety_radius=cfg.safety_radius,
                     min_true_distance=min(min_dist),
                     min_true_distance_per_agent=min_dist,
