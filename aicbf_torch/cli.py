@@ -270,9 +270,9 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
         from .sensing.levels import sensor_level
 
         levels = {name.strip(): sensor_level(name.strip()) for name in args.sensors.split(",") if name.strip()}
-        clash = sorted(k for level in levels.values() for k in level if k in overrides)
+        clash = sorted({k for level in levels.values() for k in level if k in overrides})
         if clash:
-            raise ConfigError(f"--sensors sets {clash[0]!r} itself; drop --set {clash[0]}=...")
+            raise ConfigError(f"--sensors sets {clash[0]!r} itself; drop --set {clash[0]}=... or the named sensors")
     for level in (levels or {"": {}}).values():
         _montecarlo_preflight(args, seeds, modes, {**overrides, **level})
     default = Path("runs") / "montecarlo" / args.family.replace("/", "_")
@@ -299,7 +299,9 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
         docs[name], _ = _montecarlo_run(args, seeds, modes, {**overrides, **level}, out / f"sensor-{name}")
     command = (f"aicbf montecarlo {args.family} --seeds {args.seeds} --modes {args.modes} --T {args.T:g} "
                f"--sensors {','.join(levels)}" + "".join(f" --set {item}" for item in args.set or []))
-    table = sensors_markdown(docs, levels, args.family, command)
+    settings = {name: {**level, **{k: v for k, v in overrides.items() if k.startswith("sensor.")}}
+                for name, level in levels.items()}
+    table = sensors_markdown(docs, settings, args.family, command)
     atomic_write_bytes(out / "sensors.md", table.encode())
     atomic_write_bytes(out / "sensors.json", (dumps({"family": args.family, "command": command, "sensors": levels,
                                                      "tables": docs}, indent=2) + "\n").encode())

@@ -12,8 +12,8 @@ PAPER_MODES = ("none", "cbf", "aicbf")
 """The three modes of the paper's Fig. 11."""
 
 ESTIMATOR_VARIANTS = ("difference", "kalman", "observer")
-"""The estimators a robust mode can name in a Monte Carlo's mode list: ``raicbf:kalman`` is ``raicbf`` with
-``robust.estimator = "kalman"``."""
+"""The estimators of the robust rows (``robust.estimator``, :mod:`aicbf_torch.estimators`); a robust mode can name
+one in a Monte Carlo's mode list: ``raicbf:kalman`` is ``raicbf`` with ``robust.estimator = "kalman"``."""
 
 
 def split_mode(spec: str) -> tuple[str, str | None]:

@@ -84,16 +84,30 @@ def test_a_scenarios_noise_does_not_depend_on_its_batch():
 
 @pytest.mark.parametrize("key", json.loads(GOLDEN.read_text()).keys())
 def test_the_default_sensor_reproduces_the_runs_before_it_existed(key):
-    """With the defaults (no noise, every step, no delay, no dropout), a run is bit for bit the run the code made
-    before the sensor model existed (values recorded then, tests/data/perfect_sensor_golden.json)."""
+    """With the defaults (no noise, every step, no delay, no dropout), a run is the run the code made before the
+    sensor model existed (values recorded then, tests/data/perfect_sensor_golden.json). The values were recorded on
+    another CPU, whose BLAS kernels round differently in the last bits (measured: up to 2e-13 here), so they are
+    compared to 1e-9; on one machine the runs are bit for bit (the next test)."""
     name, mode = key.split(":")
     golden = json.loads(GOLDEN.read_text())[key]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         r = simulate(get_scenario(name, mode=mode, seed=3, T=2.0))
-    assert [r.record.u[k, 0].tolist() for k in (0, 50, 100, 150, 200)] == golden["u"]
-    assert r.record.x[-1, 0].tolist() == golden["x_final"]
-    assert r.record.zhat[-1, 0].tolist() == golden["zhat_final"]
+    close = dict(rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(r.record.u[torch.tensor([0, 50, 100, 150, 200]), 0],
+                               torch.tensor(golden["u"], dtype=F64), **close)
+    torch.testing.assert_close(r.record.x[-1, 0], torch.tensor(golden["x_final"], dtype=F64), **close)
+    torch.testing.assert_close(r.record.zhat[-1, 0], torch.tensor(golden["zhat_final"], dtype=F64), **close)
+
+
+def test_the_perfect_sensor_draws_nothing():
+    """A perfect sensor's seed changes nothing, bit for bit: it passes ``C z`` through and draws no noise."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        runs = [simulate(get_scenario("random", mode="raicbf", seed=3, T=1.0).with_overrides({"sensor.seed": s}))
+                for s in (0, 12345)]
+    for name in ("u", "x", "zhat"):
+        torch.testing.assert_close(getattr(runs[0].record, name), getattr(runs[1].record, name), rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("setting, value, message", [
@@ -204,8 +218,9 @@ def test_inputs_no_vehicle_has_are_held_by_the_fallback_under_a_real_sensor():
         warnings.simplefilter("always")
         r = simulate(cfg)
     s = r.summary
-    assert s["implausible_fallback_steps"] > 0 and s["implausible_input_steps"] >= s["implausible_fallback_steps"]
-    assert any("fallback input was applied" in str(w.message) for w in caught)
+    # the first implausible input latches the brake for the rest of the run: every implausible step is held
+    assert s["implausible_input_steps"] > 0 and s["implausible_fallback_steps"] >= s["implausible_input_steps"]
+    assert any("held by the brake" in str(w.message) for w in caught)
     assert float(r.record.x[:, 0, :2].norm(dim=-1).max()) < 20.0  # the arena is about (8..14, 3..10)
     assert get_scenario("random").controller_config().on_implausible == "warn"  # the perfect sensor: counted only
 

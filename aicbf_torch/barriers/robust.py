@@ -100,9 +100,9 @@ def robust_position_rows(
             positions, see the module docstring), ``rows.vertices = 3``.
 
     Returns:
-        :class:`BarrierRows` with ``h`` (the true-position barrier), ``psi = psi_r`` and the robust
-        terms in ``LF_h`` (``-nu . ahat - eps_a`` and the bounded curvature) and ``margin_term``
-        (``-k1 eps_v``, the velocity bound's cost in the row).
+        :class:`BarrierRows` with ``h`` (the barrier of the measured positions; with ``eps_p`` its lower bound
+        ``|p - phat| - eps_p - r_min``), ``psi = psi_r`` and the robust terms in ``LF_h`` (``-nu . ahat - eps_a``
+        and the bounded curvature) and ``margin_term`` (``-k1 eps_v``, the velocity bound's cost in the row).
     """
     alpha1 = alpha1 or LinearClassK(1.0)
     class_k = class_k or LinearClassK(1.0)
@@ -145,7 +145,9 @@ def robust_position_rows(
 
 SIN_MAX = 0.98
 """The largest ``sin theta`` of the direction's uncertainty (``eps_p`` close to the distance): beyond it the
-vertex ``nuhat / cos theta`` grows without bound; the pair is then within its bound of contact anyway."""
+vertex ``nuhat / cos theta`` grows without bound. The clamp leaves the three rows short of the cone only where
+``eps_p > 0.98 |dhat|``, where the barrier's lower bound ``|dhat| - eps_p - r_min`` is already negative for
+any pair closer than ``r_min / 0.02`` (25 m): the rows then push the pair apart without a guarantee."""
 
 
 def _estimated_position_rows(x, f, g, f_jacobian, p_hat, v_hat, a_hat, eps_v, eps_a, eps_p, *, pos, r_min, k1,

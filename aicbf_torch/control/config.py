@@ -12,6 +12,7 @@ import numpy as np
 from ..barriers.base import BARRIERS
 from ..barriers.class_k import CLASS_K
 from ..exceptions import ConfigError
+from ..modes import ESTIMATOR_VARIANTS
 from .clf import CLFS
 from .fallback import FALLBACKS
 from .qp import check_solver
@@ -62,7 +63,7 @@ class ControllerConfig:
             beyond which a scenario-step is counted (``implausible_input_steps`` in the run summary) and
             warned about once; enforced only by ``on_implausible``.
         on_implausible: what an input beyond ``u_plausible`` does: ``warn`` (apply it, counted and warned),
-            ``fallback`` (the scenario is held by the fallback input from then on, counted) or ``auto``
+            ``fallback`` (the scenario is held by the brake from then on, counted) or ``auto``
             (``fallback`` with a real sensor, whose noise can drive an observer's rows to any input, ``warn``
             with the perfect one).
         hold_margin: the sampled-data margin of the rows (``on``: every row asks for as much more than zero as
@@ -178,7 +179,7 @@ class ControllerConfig:
             raise ConfigError(f"ControllerConfig.solver_options must be a dict, got {self.solver_options!r}")
 
 
-ESTIMATOR_NAMES = ("auto", "difference", "kalman", "observer")
+ESTIMATOR_NAMES = ("auto", *ESTIMATOR_VARIANTS)
 KALMAN_MODELS = ("cv", "ca")
 
 
@@ -196,10 +197,11 @@ class RobustConfig:
         estimator: what estimates the external agents for the rows: ``difference`` (the backward difference of
             the samples), ``kalman`` (a Kalman filter), ``observer`` (the learned NN adaptive observer) or
             ``auto`` (``observer`` in ``raicbf``, ``difference`` in ``rcbf``).
-        risk: the declared risk of each run of bounds: the long-run fraction of control steps at which a bound
-            the rows use may fail (split evenly over position, velocity and acceleration; real sensor).
-        hindsight: the window [s] of the later samples whose fit judges an estimate's position and velocity
-            (twice that for its acceleration; real sensor).
+        risk: the declared risk of the bounds the rows read: the long-run fraction of control steps at which one
+            of them may fail (shared 10 / 45 / 45 % by position, velocity and acceleration; real sensor).
+        hindsight: the window [s] of the later samples whose fit judges an estimate's position and velocity at
+            5 mm and 100 Hz (it grows with the samples' noise density; 1.5 times that for the acceleration; real
+            sensor).
         risk_gain: how far the bounds' inflation moves per missed step (real sensor).
         kalman_model: the Kalman filter's model, ``ca`` (constant acceleration) or ``cv`` (constant velocity).
         kalman_q: its process noise's spectral density (unset: ``(a_max / 6)^2``).

@@ -418,12 +418,13 @@ class SafetyController:
         wild = result.u.abs().amax(-1) > self.config.u_plausible  # (B,)
         result.implausible = wild
         if self.config.on_implausible == "fallback":
-            # a scenario whose rows asked for an input no vehicle has is held by the fallback from then on
+            # a scenario whose rows asked for an input no vehicle has is held by the brake from then on (whatever
+            # controller.fallback is): the vehicle stops
             held = wild if self.diverged is None or self.diverged.shape != wild.shape else self.diverged | wild
             self.diverged = held
+            result.held = held
             if bool(held.any()):
-                result.u = torch.where(held.unsqueeze(-1), self.fallback(x, u_nom).to(result.u), result.u)
-                result.implausible = held
+                result.u = torch.where(held.unsqueeze(-1), self.fallback.brake(x).to(result.u), result.u)
                 self.counters.implausible_fallback_steps += int(held.sum())
         if self.config.hold_margin == "on":
             self._held_rows = (exact.drift.detach(), exact.Lg_h.detach(), result.u.detach())

@@ -78,12 +78,19 @@ class FallbackPolicy:
 
     def __call__(self, x: torch.Tensor, u_nom: torch.Tensor) -> torch.Tensor:
         """Fallback inputs ``(B, m)`` for states ``x`` ``(B, n)`` and nominal inputs ``(B, m)``."""
-        u = self.fn(self, x, u_nom)
+        return self._clip(self.fn(self, x, u_nom))
+
+    def _clip(self, u: torch.Tensor) -> torch.Tensor:
+        """``u`` clipped to the input box."""
         if not (np.isfinite(self.u_min).any() or np.isfinite(self.u_max).any()):
             return u
         lo = torch.as_tensor(self.u_min, dtype=u.dtype, device=u.device)
         hi = torch.as_tensor(self.u_max, dtype=u.dtype, device=u.device)
         return torch.clamp(u, min=lo, max=hi)
+
+    def brake(self, x: torch.Tensor) -> torch.Tensor:
+        """The braking input ``-k_brake v`` ``(B, m)``, clipped to the box, whatever ``kind`` is."""
+        return self._clip(_brake(self, x, x))
 
     def remember(self, u: torch.Tensor, safe: torch.Tensor) -> None:
         """Store ``u`` ``(B, m)`` where ``safe`` ``(B,)`` is true (the scenario's QP was optimal)."""

@@ -69,18 +69,20 @@ class QPResult:
         delta: CLF relaxation ``(B,)``.
         status_code: ``(B,)`` int64 :class:`QPStatus` values, on the CPU.
         found: ``(B,)`` bool, the hard QP was solved.
-        active: ``(B, N)`` bool, barrier rows met with equality (slack included).
+        active: ``(B, R)`` bool, barrier rows met with equality (slack included); ``R`` the rows, one per external
+            agent (three per agent for the robust rows with estimated positions).
         clf_active: ``(B,)`` bool, the CLF row is tight.
         box_active: ``(B, m)`` bool, the input sits on a bound.
-        slack: barrier-row slack ``(B, N)`` (zero when ``optimal``).
+        slack: barrier-row slack ``(B, R)`` (zero when ``optimal``).
         u_nom: nominal inputs ``(B, m)``.
         h: barrier values ``(B, N)`` (``None`` if the caller gave none).
         V: CLF values ``(B,)`` when the controller supplied them.
         solve_time: wall time in the QP backend this step, seconds.
         nonfinite: ``(B,)`` bool, the barrier rows held NaN or Inf and the fallback was applied
             (``None`` when every row was finite).
-        implausible: ``(B,)`` bool, the QP's input exceeded ``controller.u_plausible`` (where
-            ``on_implausible = "fallback"`` the fallback input is ``u``); ``None`` when not checked.
+        implausible: ``(B,)`` bool, the QP's input exceeded ``controller.u_plausible``; ``None`` when not checked.
+        held: ``(B,)`` bool, the scenario is held by the brake since such an input (``on_implausible =
+            "fallback"``; ``u`` is then the brake); ``None`` otherwise.
     """
 
     u: torch.Tensor
@@ -97,6 +99,7 @@ class QPResult:
     solve_time: float = 0.0
     nonfinite: torch.Tensor | None = None
     implausible: torch.Tensor | None = None
+    held: torch.Tensor | None = None
 
     @property
     def status(self) -> list[QPStatus]:

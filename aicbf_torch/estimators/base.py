@@ -52,6 +52,27 @@ class Estimate:
     accelerations: dict[str, Component]
 
 
+RISK_SHARES = {"p": 0.1, "v": 0.45, "a": 0.45}
+"""How the declared risk is shared among the bounds the rows read: the position's bound costs the rows least (a
+centimetre of radius), so it takes the smallest share; velocity and acceleration split the rest."""
+
+
+def bound_risk(risk: float, name: str, predictors: int) -> float:
+    """The share of the declared ``risk`` of the bound ``name``: :data:`RISK_SHARES` of position (``p``), velocity
+    (``v``) and acceleration, the acceleration's split again over its ``predictors`` (the rows read the tightest,
+    so any may be the one they read): by the union bound the bounds the rows read hold together with
+    probability at least ``1 - risk``."""
+    if name in ("p", "v"):
+        return risk * RISK_SHARES[name]
+    return risk * RISK_SHARES["a"] / max(predictors, 1)
+
+
+def position_risk(risk: float) -> float:
+    """The smaller of the position's and the velocity's shares of ``risk``: the risk of the estimators' priors of
+    both."""
+    return risk * min(RISK_SHARES["p"], RISK_SHARES["v"])
+
+
 def gaussian_factor(k: int, risk: float) -> float:
     """``sqrt(chi2_k^{-1}(1 - risk) / k)``: the radius, in units of the root-mean-square norm, of a
     ``k``-dimensional isotropic Gaussian error that holds with probability ``1 - risk`` (every scale here is a

@@ -53,7 +53,9 @@ class Hindsight:
     """The recent samples of every agent and cubic fits of them over a window of time.
 
     Args:
-        batch, agents, k: ``B``, ``N`` and the position's dimension.
+        batch: ``B``, the scenarios.
+        agents: ``N``, the external agents.
+        k: the position's dimension.
         capacity: samples kept per agent.
         velocity_weight: weight of a velocity sample against a position sample (``sigma_p^2 / sigma_v^2``),
             ``None`` where velocities are not measured.
@@ -150,13 +152,21 @@ class Calibrator:
     Args:
         names: the components and the reference each is scored against, e.g. ``{"p": "p", "v": "v",
             "model": "a", "filter": "a"}``.
-        batch, agents, k: ``B``, ``N``, the position's dimension.
-        dt: the control step [s]; every: control steps between samples; delay: the sensor's delay in steps.
+        batch: ``B``, the scenarios.
+        agents: ``N``, the external agents.
+        k: the position's dimension.
+        dt: the control step [s].
+        every: control steps between samples.
+        delay: the sensor's delay in steps.
         risk: each bound's declared risk (the fraction of steps it may miss), by name.
-        lag: half the hindsight reference's window [s]; window: the memory of the scores [s];
-        warmup: checks (arrivals of a reference) a bound needs before it replaces the prior; step:
-        ``robust.risk_gain``.
+        lag: ``robust.hindsight``, the reference's window [s] at 5 mm and 100 Hz (:func:`hindsight_window`).
+        window: the memory of the scores [s].
+        warmup: checks a bound needs before it replaces the prior.
+        step: ``robust.risk_gain``, the gain of the quantile tracker.
         velocity_weight: see :class:`Hindsight`.
+        noise: the samples' position noise variance summed over the axes [m^2] (the references' noise is it
+            times the fit's leverage).
+        like: a tensor of the dtype and device.
     """
 
     def __init__(self, names: dict[str, str], *, batch: int, agents: int, k: int, dt: float, every: int,
@@ -168,7 +178,7 @@ class Calibrator:
         # the checks run at most every CHECK_PERIOD seconds (each judges the control steps since the last)
         self.stride = self.every * max(1, int(round(CHECK_PERIOD / (self.every * self.dt))))
         self.risk = [float(risk[name]) for name in self.names]
-        self.warmup, self.window = int(warmup), float(window)
+        self.warmup = int(warmup)
         period = every * dt
         self.lag = float(lag)
         self.delay = delay * dt
@@ -187,7 +197,7 @@ class Calibrator:
         longest = max(self.widths.values())
         self.hindsight = Hindsight(batch, agents, k, capacity=int(math.ceil(longest / period)) + 8,
                                    velocity_weight=velocity_weight, like=like)
-        self.horizon = int(math.ceil(longest / dt)) + 8 * every + 2  # control steps of estimates kept
+        self.horizon = int(math.ceil(longest / dt)) + 8 * every + 2 * self.stride + 2  # control steps of estimates kept
         H, C = self.horizon, len(self.names)
         self.values = torch.zeros(H, C, batch, agents, k, **opts)
         self.scales = torch.ones(H, C, batch, agents, **opts)
@@ -199,7 +209,10 @@ class Calibrator:
         self.score_noise = torch.zeros(C, batch, agents, self.arrivals, **opts)  # z times the references' noise
         self.score_time = torch.full((C, batch, agents, self.arrivals), -math.inf, **opts)
         self._slot = torch.zeros(C, batch, agents, dtype=torch.long, device=like.device)
-        self.behind = [self.widths[q] - self.delay for q in self.names.values()]  # how far the judged times lag
+        # how far the judged times lag the present: a reference's window, and up to one stride between checks
+        self.behind = [self.widths[q] + self.stride * dt for q in self.names.values()]
+        self._judged = {w: torch.full((batch, agents), -1, dtype=torch.long, device=like.device)
+                        for w in set(self.widths.values())}  # the last step each reference judged, per agent
         self.inflation = torch.zeros(C, batch, agents, **opts)
         self._fresh: torch.Tensor | None = None  # agents with a sample since the last check
         self.count = torch.zeros(C, batch, agents, dtype=torch.long, device=like.device)
@@ -265,9 +278,11 @@ class Calibrator:
         ks = k_c.unsqueeze(-1) + offsets  # (B, N, E) the control steps the reference judges
         slot = ks % self.horizon
         held = self.steps.to(ks.device)[slot]  # (B, N, E) which step each slot holds
-        usable = (held == ks) & valid.unsqueeze(-1) & (ks >= 0) & (ks <= k)
+        judged = self._judged[width]
+        usable = (held == ks) & valid.unsqueeze(-1) & (ks >= 0) & (ks <= k) & (ks > judged.unsqueeze(-1))
         if not bool(usable.any()):
             return None
+        self._judged[width] = torch.where(usable.any(-1), torch.maximum(judged, k_c), judged)  # each step once
         tau = ks.to(coef.dtype) * self.dt - start.unsqueeze(-1)  # (B, N, E)
         references, spreads = {}, {}
         for quantity, (order, _) in REFERENCES.items():
@@ -283,10 +298,11 @@ class Calibrator:
         c = list(self.names).index(name)
         recent = self.score_time[c] >= t - self.behind[c] - self.memory
         base = torch.where(recent, self.score_max[c], 0.0).amax(-1)
-        tail = self.tails[c][self.count[c].clamp(max=self.per_memory)]
+        checks = recent.sum(-1)  # the checks in the memory
+        tail = self.tails[c][checks.clamp(max=self.per_memory)]
         # no bound below what the checks can resolve: the references' own noise at the bound's quantile
-        resolution = (self.score_noise[c] * recent).sum(-1) / recent.sum(-1).clamp_min(1)
-        calibrated = torch.maximum((1.0 + self.inflation[c]) * tail * base, resolution) * component.scale
+        resolution = (self.score_noise[c] * recent).sum(-1) / checks.clamp_min(1)
+        calibrated = torch.maximum((1.0 + self.inflation[c]) * tail * base, resolution) * _positive(component.scale)
         ready = (self.count[c] >= self.warmup) & recent.any(-1)
         return torch.where(ready, calibrated, component.prior)
 
@@ -296,10 +312,16 @@ class Calibrator:
         self.steps[slot] = k
         for c, name in enumerate(self.names):
             self.values[slot, c] = components[name].value
-            self.scales[slot, c] = components[name].scale
+            self.scales[slot, c] = _positive(components[name].scale)
             self.bounds[slot, c] = bounds[name]
 
     def miss_rate(self) -> dict[str, torch.Tensor]:
-        """``{name: (B, N)}``: the fraction of scored steps whose residual exceeded the bound used (NaN where
-        none was scored): the checkable counterpart of ``bound_validity``."""
+        """``{name: (B, N)}``: the fraction of checked steps whose residual exceeded the bound used, widened by the
+        reference's noise (NaN where none was checked): what the controller itself saw of its bounds' misses
+        (``checked_miss_rate`` in the run summary), the checkable counterpart of ``bound_validity``."""
         return {name: self.missed[c] / self.scored[c] for c, name in enumerate(self.names)}
+
+
+def _positive(scale: torch.Tensor) -> torch.Tensor:
+    """An estimator's error scale where it is positive, 1 where it is not (an estimate with no scale of its own)."""
+    return torch.where(scale > 0, scale, torch.ones_like(scale))

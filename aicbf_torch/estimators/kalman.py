@@ -14,6 +14,8 @@ scales grow at once.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from ..exceptions import ConfigError
@@ -116,6 +118,7 @@ class AxisKalman:
         return torch.where(keep, innovation[..., 0], 0.0)
 
     @staticmethod
+    @functools.lru_cache(maxsize=8)
     def _nis_limit(dof: int) -> float:
         from scipy.stats import chi2
 
@@ -146,13 +149,13 @@ def filter_prior(settings) -> list[float]:
     return [0.0, (settings.v0_max / 3.0) ** 2, (settings.a_max / 3.0) ** 2]
 
 
-def process_noise(settings, order: int) -> float:
+def process_noise(settings) -> float:
     """The process noise's density: ``robust.kalman_q``, or ``(robust.a_max / 6)^2`` per second (1 with the
     default prior)."""
     return float(settings.kalman_q) if settings.kalman_q is not None else (settings.a_max / 6.0) ** 2
 
 
-from .base import ESTIMATORS, Estimate, Estimator, gaussian_factor  # noqa: E402
+from .base import ESTIMATORS, Estimate, Estimator, gaussian_factor, position_risk  # noqa: E402
 from .calibration import Component  # noqa: E402
 
 
@@ -168,9 +171,9 @@ class KalmanEstimator(Estimator):
         s = ctx.settings
         self.order = {"cv": 2, "ca": 3}[s.kalman_model]
         r_p, r_v = _variances(ctx)
-        self.filter = AxisKalman(self.order, process_noise(s, self.order), r_p, r_v, filter_prior(s))
+        self.filter = AxisKalman(self.order, process_noise(s), r_p, r_v, filter_prior(s))
         self.accelerations = ("filter",)
-        self.z = gaussian_factor(ctx.Mp.shape[0], s.risk * 0.1)  # the priors of p and v (their smallest share)
+        self.z = gaussian_factor(ctx.Mp.shape[0], position_risk(s.risk))  # the priors of p and v
 
     def update(self, reading, t: float) -> None:
         p, v = self.measured(reading)

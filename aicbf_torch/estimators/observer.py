@@ -32,7 +32,7 @@ import torch
 from ..exceptions import ConfigError
 from ..observers.bank import ObserverBank
 from ..observers.config import DEFAULT_POLES
-from .base import ESTIMATORS, Estimate, Estimator, gaussian_factor
+from .base import ESTIMATORS, Estimate, Estimator, gaussian_factor, position_risk
 from .calibration import Component
 from .kalman import AxisKalman, _variances, block_scale, estimate_from_state, filter_prior, process_noise
 
@@ -66,7 +66,7 @@ class ObserverEstimator(Estimator):
                              f"external state has {n} entries, {len(self.pos)} positions and {len(self.vel)} "
                              "velocities")
         r_p, r_v = _variances(ctx)
-        q = process_noise(s, 3)
+        q = process_noise(s)
         self.teacher = AxisKalman(3, q, r_p, r_v, filter_prior(s))
         q_model = float(s.model_q)
         self.aided = AxisKalman(2, q_model, r_p, r_v, filter_prior(s))
@@ -80,7 +80,7 @@ class ObserverEstimator(Estimator):
                                                device=ctx.like.device)
         law_config = cfg.law if s.model_alpha is None else dataclasses.replace(cfg.law, alpha=float(s.model_alpha))
         self.law, _ = law_config.build(self.bank, ctx.dt)
-        self.z = gaussian_factor(ctx.Mp.shape[0], s.risk * 0.1)  # the priors of p and v (their smallest share)
+        self.z = gaussian_factor(ctx.Mp.shape[0], position_risk(s.risk))  # the priors of p and v
         self.n = n
 
     def _state(self, p: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

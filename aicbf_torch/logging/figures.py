@@ -583,6 +583,22 @@ def has_sensor_estimates(record: SimulationRecord) -> bool:
 ESTIMATOR_COLORS = {"difference": "tab:orange", "kalman": "tab:green", "observer": "tab:blue"}
 
 
+def _measured_positions(record: SimulationRecord, b: int, i: int) -> np.ndarray | None:
+    """``(K, k)`` the positions the held samples of agent ``i`` in scenario ``b`` measure (``M y`` with
+    ``M C`` the position rows of the identity); ``None`` when nothing was recorded or ``C`` does not measure them."""
+    if record.y is None:
+        return None
+    y = _np(record.y[:, b, i])
+    C = (record.meta or {}).get("C")
+    pos = list(record.position_indices)
+    if C is None:
+        return y[:, : len(pos)]
+    C = np.asarray(C, dtype=float)
+    E = np.eye(C.shape[1])[pos]
+    M = E @ np.linalg.pinv(C)
+    return y @ M.T if np.allclose(M @ C, E, atol=1e-9) else None
+
+
 def fig_sensor(record: SimulationRecord, scenario: int = 0, caption: str | None = None,
                agent: int | None = None) -> Figure:
     """The external agent that came closest to the local one (or ``agent``): its true position, velocity and
@@ -607,6 +623,7 @@ def fig_sensor(record: SimulationRecord, scenario: int = 0, caption: str | None 
         estimates[other] = {"position": fields["p_hat"], "velocity": fields["v_hat"], "acceleration": fields["a_hat"]}
     bounds = {"position": record.bound_p, "velocity": record.bound_v, "acceleration": record.bound_a}
     units = {"position": "m", "velocity": "m/s", "acceleration": "m/s^2"}
+    measured = _measured_positions(record, b, i)
     fig = _new_figure((11.0, 7.6))
     axes = fig.subplots(3, 2, sharex=True)
     for row, quantity in enumerate(("position", "velocity", "acceleration")):
@@ -616,8 +633,8 @@ def fig_sensor(record: SimulationRecord, scenario: int = 0, caption: str | None 
             ax = axes[row, col]
             ax.fill_between(t, mid[:, col] - band, mid[:, col] + band, color="tab:blue", alpha=0.15, lw=0,
                             label=f"{rows_name} +- bound")
-            if quantity == "position" and record.y is not None:
-                ax.plot(t, _np(record.y[:, b, i])[:, col], ".", color="0.55", ms=1.5, label="held samples")
+            if quantity == "position" and measured is not None:
+                ax.plot(t, measured[:, col], ".", color="0.55", ms=1.5, label="held samples")
             ax.plot(t, truth[quantity][:, col], color="black", lw=1.2, label="true")
             for est, values in estimates.items():
                 ax.plot(t, _np(values[quantity][:, b, i])[:, col], lw=0.9, color=ESTIMATOR_COLORS.get(est, "tab:red"),

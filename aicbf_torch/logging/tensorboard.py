@@ -104,7 +104,7 @@ def _scalar_columns(record: SimulationRecord | SimpleNamespace, b: int,
                     measurements: bool = False) -> dict[str, torch.Tensor]:
     """``{tag: (K,) float64 tensor}`` for scenario ``b``, in the order of :func:`scalar_tags` (then the sensor's
     tags where ``measurements``: ``sensor/measured/UAV-i/y<j>`` the held samples, ``sensor/true/UAV-i/y<j>`` the
-    true outputs' positions; and, in the robust modes with a real sensor, ``robust/bound_position``,
+    true outputs ``C z``; and, in the robust modes with a real sensor, ``robust/bound_position``,
     ``robust/error_position``, ``robust/estimate/UAV-i/<axis>`` and the other estimators' bounds and errors).
 
     ``record`` is a :class:`SimulationRecord` or any object with its per-sample fields
@@ -152,11 +152,13 @@ def _scalar_columns(record: SimulationRecord | SimpleNamespace, b: int,
     y = getattr(record, "y", None)
     if measurements and y is not None:
         held = f64(y[:, b])  # (K, N, p)
+        C = (getattr(record, "meta", None) or {}).get("C")
+        true_y = z @ torch.tensor(C, dtype=torch.float64).T if C is not None else z[..., ix]
         for i in range(held.shape[1]):
             for j in range(held.shape[2]):
                 columns[f"sensor/measured/{_agent(i)}/y{j + 1}"] = held[:, i, j]
-            for j, entry in enumerate(ix):
-                columns[f"sensor/true/{_agent(i)}/y{j + 1}"] = z[:, i, entry]
+            for j in range(true_y.shape[2]):
+                columns[f"sensor/true/{_agent(i)}/y{j + 1}"] = true_y[:, i, j]
     bound_p = getattr(record, "bound_p", None)
     if bound_p is not None and bool(torch.isfinite(bound_p[:, b]).any()):
         for group, values in (("bound_position", bound_p), ("error_position", record.error_p)):

@@ -163,13 +163,15 @@ def write_reports(rows: list[dict], modes: list[str], out_dir: str | Path, title
 
 
 def sensors_markdown(docs: dict[str, dict], levels: dict[str, dict], family: str, command: str) -> str:
-    """One table of a family's Monte Carlo under several sensors (``docs``: ``montecarlo.json`` per sensor name):
-    a row per (sensor, mode), the time to goal also as a ratio to the oracle's under the same sensor."""
+    """One table of a family's Monte Carlo under several sensors (``docs``: ``montecarlo.json`` per sensor name;
+    ``levels``: the ``sensor.*`` settings each ran with): a row per (sensor, mode), the time to goal also as a ratio
+    to the oracle's under the same sensor."""
     from ..sensing.config import SensorConfig
 
     lines = [f"### {family} under real sensors", "", f"`{command}`", "",
-             "Bound validity: the fraction of steps at which every bound the rows read (position, velocity, "
-             "acceleration; the margin for `aicbf`) held on the true states, per scenario. RMSE: the root-mean-square "
+             "Bound validity: per scenario, the least over its agents and bounds (position, velocity, acceleration; "
+             "the margin for `aicbf`) of the fraction of steps at which the bound held on the true states. "
+             "RMSE: the root-mean-square "
              "error on the true states of the velocity and acceleration estimates the rows read (the observers' in the "
              "estimate modes), median over the scenarios. Held: scenarios whose QP asked for an input beyond "
              "`controller.u_plausible`, held by the fallback input from then on. Farthest: the largest distance of "

@@ -521,6 +521,7 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
     history: tuple = (None, None)
     per_scenario_nonfinite = torch.zeros(cfg.batch, dtype=torch.long)
     implausible = torch.zeros(cfg.batch, dtype=torch.long, device=x.device)  # (B,) steps with |u_i| > u_plausible
+    held_steps = torch.zeros(cfg.batch, dtype=torch.long, device=x.device)  # (B,) steps held by the brake since
     u_plausible = controller.config.u_plausible
     started = time.perf_counter()
     t = 0.0
@@ -561,6 +562,8 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
             if result.nonfinite is not None:
                 per_scenario_nonfinite += result.nonfinite.cpu()
             implausible += result.implausible if result.implausible is not None else u.abs().amax(-1) > u_plausible
+            if result.held is not None:
+                held_steps += result.held
             metrics.update(z=z, zhat=zhat, margin=margin, h_true=h_true, h_est=h_est, distance=distance,
                            status=result.status_code, pos=pos,
                            delta=result.delta, t=t, error_entries=parts.error_entries,
@@ -640,6 +643,7 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
             safety_radius=cfg.safety_radius,
             r_min=controller.config.r_min,
             sensor=cfg.sensor.describe(),
+            C=bank.C.detach().cpu().double().tolist(),
             estimator=cfg.robust.resolved_estimator(cfg.mode) if cfg.mode in ROBUST_MODES else None,
             dt=cfg.dt,
             T=cfg.T,
@@ -648,15 +652,21 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
     )
     summaries = metrics.summaries(cfg, record, wall_time_s=wall, configs=sim.configs, uses_margin=parts.uses_margin)
     handled = controller.config.on_implausible == "fallback"
-    for summary, count, wild in zip(summaries, per_scenario_nonfinite.tolist(), implausible.tolist(), strict=True):
+    for summary, count, wild, held in zip(summaries, per_scenario_nonfinite.tolist(), implausible.tolist(),
+                                          held_steps.tolist(), strict=True):
         summary["nonfinite_rows_steps"] = int(count)
         summary["implausible_input_steps"] = int(wild)
-        summary["implausible_fallback_steps"] = int(wild) if handled else 0
+        summary["implausible_fallback_steps"] = int(held)
+    if parts.robust is not None and getattr(parts.robust, "sampled", False):
+        checked = {name: rate.nanmean(-1).tolist() for name, rate in parts.robust.path.calibrator.miss_rate().items()}
+        for b, summary in enumerate(summaries):
+            summary["checked_miss_rate"] = {name: rates[b] for name, rates in checked.items()}
     if bool((implausible > 0).any()) and handled:
         warnings.warn(
             f"the QP's input exceeded controller.u_plausible = {u_plausible:g} in {int(implausible.sum())} "
-            "scenario-step(s), where the fallback input was applied instead (controller.on_implausible = "
-            "'fallback'; implausible_fallback_steps in the summary): the rows asked for inputs no vehicle has, "
+            f"scenario-step(s); {int((held_steps > 0).sum())} scenario(s) are held by the brake from then on "
+            "(controller.on_implausible = 'fallback'; implausible_fallback_steps in the summary): the rows asked for "
+            "inputs no vehicle has, "
             "typically an observer driven by sensor noise (lower law.alpha, law.derivative='filtered', "
             "law.sigma or law.w_max hold it)",
             RuntimeWarning,

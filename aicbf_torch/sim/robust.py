@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from ..exceptions import ConfigError
-from ..modes import ROBUST_MODES
+from ..modes import ESTIMATOR_VARIANTS, ROBUST_MODES
 from ..observers.bank import ObserverBank
 from ..sensing.sensor import Reading
 
@@ -84,8 +84,10 @@ class RobustSource:
         position_indices: the position entries of the external agents' state.
         velocity_indices: the velocity entries of the external agents' state.
         dt: the control step.
-        sensor: the sensor's settings (:class:`~aicbf_torch.sensing.SensorConfig`; ``None``: perfect).
-        config: the scenario config (the learned observer estimator's observer and law settings).
+        sensor (SensorConfig | None): the sensor's settings (:class:`~aicbf_torch.sensing.SensorConfig`;
+            ``None``: perfect).
+        config (ScenarioConfig | None): the scenario config (the learned observer estimator's observer and
+            law settings).
     """
 
     def __init__(self, *, mode: str, bank: ObserverBank, settings, position_indices: tuple[int, ...],
@@ -116,6 +118,10 @@ class RobustSource:
         self.sensor, self.config = sensor, config
         if self.sampled and config is None:
             raise ConfigError("the robust rows' estimators need the scenario config (config=...)")
+        if self.sampled and len(self.pos) != 2:
+            raise ConfigError(f"the robust rows with estimated positions need planar positions (2 entries), got "
+                              f"{len(self.pos)}; run these agents with the perfect sensor (sensor.sigma = 0, no rate, "
+                              "delay or dropout) and robust.estimator 'difference' or 'observer'")
         self.reset()
 
     def reset(self) -> None:
@@ -126,7 +132,7 @@ class RobustSource:
         if self.sampled:
             names = [self.estimator_name]
             if self.s.compare_estimators:
-                names += [n for n in ESTIMATOR_CHOICES if n != self.estimator_name]
+                names += [n for n in ESTIMATOR_VARIANTS if n != self.estimator_name]
             paths = {n: CalibratedEstimator(n, mode=self.mode, bank=self.bank, settings=self.s, sensor=self.sensor,
                                             config=self.config, Mp=self.Mp, Mv=self.Mv, k=len(self.pos), dt=self.dt)
                      for n in names}
@@ -210,25 +216,6 @@ class RobustSource:
         return signals
 
 
-RISK_SHARES = {"p": 0.1, "v": 0.45, "a": 0.45}
-"""How the declared risk is shared among the bounds: the position's bound costs the rows least (a centimetre of
-radius), so it takes the smallest share; velocity and acceleration split the rest."""
-
-
-def bound_risk(risk: float, name: str, predictors: int) -> float:
-    """The share of the declared ``risk`` of the bound ``name``: :data:`RISK_SHARES` of position (``p``), velocity
-    (``v``) and acceleration, the acceleration's split again over its ``predictors`` (the rows read the tightest,
-    so any may be the one they read): by the union bound the bounds the rows read hold together with
-    probability at least ``1 - risk``."""
-    if name in ("p", "v"):
-        return risk * RISK_SHARES[name]
-    return risk * RISK_SHARES["a"] / max(predictors, 1)
-
-
-ESTIMATOR_CHOICES = ("difference", "kalman", "observer")
-"""The estimators ``robust.estimator`` names (``auto`` resolves to one of them)."""
-
-
 class CalibratedEstimator:
     """One estimator of :mod:`aicbf_torch.estimators` with its :class:`~aicbf_torch.estimators.Calibrator`:
     each call takes in a reading and gives the rows' :class:`RobustSignals`, every bound at the declared risk
@@ -238,6 +225,7 @@ class CalibratedEstimator:
     def __init__(self, name: str, *, mode: str, bank: ObserverBank, settings, sensor, config, Mp: torch.Tensor,
                  Mv: torch.Tensor | None, k: int, dt: float) -> None:
         from ..estimators import ESTIMATORS, Calibrator, EstimatorContext
+        from ..estimators.base import bound_risk
 
         C = bank.C
         sigma_y = C.new_tensor(sensor.sigmas).expand(C.shape[0]).square()  # (p,)
@@ -263,7 +251,6 @@ class CalibratedEstimator:
                                      lag=settings.hindsight,
                                      window=settings.window, warmup=settings.warmup, step=settings.risk_gain,
                                      velocity_weight=weight, noise=float(ctx.sigma_p.square().sum()), like=like)
-        self.last_estimate = None
 
     def __call__(self, reading: Reading, t: float, k: int) -> RobustSignals:
         self.estimator.update(reading, t)
@@ -285,7 +272,6 @@ class CalibratedEstimator:
             a_hat = torch.where(better.unsqueeze(-1), components[name].value, a_hat)
             chosen_model = torch.where(better, torch.full_like(better, name == "model"), chosen_model)
         cal.record(k, components, bounds)
-        self.last_estimate = est
         return RobustSignals(est.p.value, est.v.value, a_hat, bounds["v"], eps_a, chosen_model, eps_p=bounds["p"])
 
 
