@@ -11,6 +11,7 @@ nav:
   - Reproduction: reproduction.md
   - Sweeps: sweeps.md
   - Safety filter (gymnasium): safety-filter.md
+  - Extending: extending.md
   - Performance: performance.md
   - Reliability: reliability.md
   - API reference:

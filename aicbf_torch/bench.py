@@ -14,7 +14,10 @@ Measured in one process, one torch thread, float64, on ``paper/full-output`` unl
   and qpax are installed (``pip install 'aicbf-torch[peers]'``), with its agreement with the toolkit;
 - the numpy + cvxpy reference (``benchmarks/numpy_cvxpy_reference.py``) when cvxpy is installed.
 
-The ratios in :data:`TARGETS` take the faster torch stage. Every time is the median over ``repeats``
+The ratios in :data:`TARGETS` take the fastest torch stage (eager, ``torch.compile``, or the step's halves
+exported through AOTInductor, ``compile_backend = "aoti"``, whose cold and warm build costs are measured in a
+temporary package cache; its per-step time leaves out the export and load each run makes, as the JAX peer's
+leaves out its compile). Every time is the median over ``repeats``
 runs of the mean per-step wall time of the run's loop (after a discarded warm-up run, which also
 compiles); the reference files are loaded by path (``importlib``), not through ``sys.path``.
 """
@@ -199,8 +202,10 @@ def _function_barrier(cfg: ScenarioConfig) -> Any:
     return FunctionBarrier(h, relative_degree=2, alpha1=make_class_k(ctl.hocbf_class_k, ctl.hocbf_gain))
 
 
-def _stages(cfg: ScenarioConfig, repeats: int, breakdown: bool = False, **parts: Any) -> dict[str, Any]:
-    """Eager and compiled per-step costs of ``cfg``; the compiled one's compile time (cold, in this process)."""
+def _stages(cfg: ScenarioConfig, repeats: int, breakdown: bool = False, exported: bool = False,
+            **parts: Any) -> dict[str, Any]:
+    """Eager and compiled per-step costs of ``cfg``; the compiled one's compile time (cold, in this process);
+    with ``exported`` the AOTInductor stage too (:func:`_exported_stage`)."""
     out = {"eager": measure(cfg.replace(compile=False), repeats, breakdown, **parts)}
     before = sum(compiling.compile_seconds().values())
     failed_before = compiling.compile_failures()
@@ -218,7 +223,63 @@ def _stages(cfg: ScenarioConfig, repeats: int, breakdown: bool = False, **parts:
     failed = {k: v for k, v in compiling.compile_failures().items() if k not in failed_before}
     if failed:
         out["compiled"]["fell_back_to_eager"] = failed
-    out["best"] = min(out["eager"]["step_us"], out["compiled"]["step_us"])
+    if exported:
+        out["exported"] = _exported_stage(cfg, repeats, breakdown, **parts)
+    out["best"] = min([out["eager"]["step_us"], out["compiled"]["step_us"],
+                       *([out["exported"]["steady_step_us"]] if "exported" in out else [])])
+    return out
+
+
+def _exported_stage(cfg: ScenarioConfig, repeats: int, breakdown: bool, **parts: Any) -> dict[str, Any]:
+    """The per-step cost with ``compile_backend = "aoti"`` and what building costs: a first short run with an
+    empty package cache (export and AOTInductor build, ``cold_run_s``) and a second one that reads the
+    packages from disk (export and load, ``warm_run_s``), in a temporary cache folder. ``step_us`` includes the
+    export and the load every run makes (a few seconds); ``steady_step_us`` leaves them out, as the JAX
+    peer's times leave out its compile."""
+    import tempfile
+
+    from . import exporting
+
+    exported_cfg = cfg.replace(compile=True, compile_backend="aoti")
+    previous = os.environ.get(exporting.CACHE_ENV)
+    with tempfile.TemporaryDirectory(prefix="aicbf-bench-aoti-") as folder:
+        os.environ[exporting.CACHE_ENV] = folder
+        try:
+            short = exported_cfg.replace(T=5 * cfg.dt)
+            seen = exporting.export_mark()
+            t0 = time.perf_counter()
+            _run_once(short, **parts)
+            cold = time.perf_counter() - t0
+            records = exporting.export_records(seen)
+            t0 = time.perf_counter()
+            _run_once(short, **parts)
+            warm = time.perf_counter() - t0
+            out = measure(exported_cfg, repeats, **parts)
+            if breakdown:
+                timer = closed_loop.StepTimer()
+                seen = exporting.export_mark()
+                _run_once(exported_cfg, timer=timer, **parts)
+                for record in exporting.export_records(seen):  # the export and load, as in steady_step_us
+                    section = "control" if record.name == "ControlHalf" else "integrate"
+                    timer.totals[section] -= record.first_call_s
+                out["breakdown_us"] = {k: 1e6 * v / (exported_cfg.steps + 1) for k, v in timer.totals.items()}
+            steady = []
+            for _ in range(repeats):
+                seen = exporting.export_mark()
+                per_step = _run_once(exported_cfg, **parts)
+                first = sum(r.first_call_s for r in exporting.export_records(seen))
+                steady.append(per_step - first / (exported_cfg.steps + 1))
+            out["steady_step_us"] = 1e6 * statistics.median(steady)
+        finally:
+            if previous is None:
+                os.environ.pop(exporting.CACHE_ENV, None)
+            else:
+                os.environ[exporting.CACHE_ENV] = previous
+    out.update(cold_run_s=cold, warm_run_s=warm, export_s=sum(r.export_s for r in records),
+               build_s=sum(r.build_s for r in records))
+    failed = {r.name: r.failed for r in records if r.failed}
+    if failed:
+        out["fell_back_to_eager"] = failed
     return out
 
 
@@ -303,7 +364,7 @@ def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0, 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         cfg1 = base.replace(T=steps(400) * dt)
-        out["b1"] = _stages(cfg1, repeats, breakdown=True)
+        out["b1"] = _stages(cfg1, repeats, breakdown=True, exported=True)
         ctl_cfg = cfg1.controller_config()
         log = _QPLog(ctl_cfg.p)
         _run_once(cfg1, timer=log)
@@ -315,11 +376,11 @@ def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0, 
         )
         B = 1024
         cfgb = base.replace(T=steps(20) * dt, batch=B, batch_jitter=0.05).with_overrides({"controller.solver": "auto"})
-        b1024 = _stages(cfgb, repeats)
+        b1024 = _stages(cfgb, repeats, exported=True)
         solver = closed_loop.build_simulation(cfgb.replace(T=cfgb.dt)).controller.qp.backend(B)
         out["b1024"] = {**b1024, "per_scenario_us": b1024["best"] / B, "solver": solver}
         cfgn = get_scenario("random-64", seed=0).replace(T=steps(200) * dt)
-        out["n64"] = _stages(cfgn, repeats)
+        out["n64"] = _stages(cfgn, repeats, exported=True)
         mlp = base.with_overrides({"observer.network": "mlp"}).replace(T=steps(200) * dt)
         out["mlp"] = _stages(mlp, repeats)
         fb_cfg = base.replace(T=steps(200) * dt)
@@ -344,7 +405,8 @@ def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0, 
     }
     out["ratios"] = {**ratios, "b1_over_jax_loop": over(b1, "b1_loop_us"),
                      "b1_over_bare_piqp": b1 / out["bare_piqp_us"],
-                     "eager_over_compiled_b1": out["b1"]["eager"]["step_us"] / out["b1"]["compiled"]["step_us"]}
+                     "eager_over_compiled_b1": out["b1"]["eager"]["step_us"] / out["b1"]["compiled"]["step_us"],
+                     "eager_over_exported_b1": out["b1"]["eager"]["step_us"] / out["b1"]["exported"]["steady_step_us"]}
     out["targets"] = {
         k: {"target": f"{op} {v}", "measured": ratios[k],
             "met": None if ratios[k] is None else (ratios[k] <= v if op == "<=" else ratios[k] >= v)}
@@ -373,11 +435,19 @@ def _format(result: dict[str, Any]) -> str:
         e, c = r["eager"], r["compiled"]
         text = (f"{name}: eager {e['step_us'] / unit:.1f} us, compiled {c['step_us'] / unit:.1f} us "
                 f"(compile {c['compile_s']:.1f} s cold, second run {c['second_short_run_s']:.2f} s)")
-        return text + (f" [fell back to eager: {c['fell_back_to_eager']}]" if "fell_back_to_eager" in c else "")
+        text += f" [fell back to eager: {c['fell_back_to_eager']}]" if "fell_back_to_eager" in c else ""
+        x = r.get("exported")
+        if x is not None:
+            text += (f", exported {x['steady_step_us'] / unit:.1f} us ({x['step_us'] / unit:.1f} with the export "
+                     f"of each run; AOTInductor: cold run {x['cold_run_s']:.1f} s, "
+                     f"of which export {x['export_s']:.1f} s and build {x['build_s']:.1f} s; "
+                     f"warm run {x['warm_run_s']:.1f} s)")
+            text += f" [fell back to eager: {x['fell_back_to_eager']}]" if "fell_back_to_eager" in x else ""
+        return text
 
     lines.append(stage("B=1 per step", result["b1"]))
-    for label, key in (("eager", "eager"), ("compiled", "compiled")):
-        parts = result["b1"][key].get("breakdown_us", {})
+    for label, key in (("eager", "eager"), ("compiled", "compiled"), ("exported", "exported")):
+        parts = result["b1"].get(key, {}).get("breakdown_us", {})
         lines.append(f"  {label} breakdown: " + ", ".join(f"{k} {v:.0f}" for k, v in parts.items()) + " (us)")
     lines.append(f"  bare PIQP {result['bare_piqp_us']:.1f} us/QP")
     pc = result.get("plant_call")

@@ -47,10 +47,12 @@ def _parse_sets(items: list[str]) -> dict[str, object]:
 
 def _config(args: argparse.Namespace) -> ScenarioConfig:
     overrides = _parse_sets(args.set or [])
-    for flag in ("T", "dt", "seed", "mode", "batch", "record_every", "compile", "device"):
+    for flag in ("T", "dt", "seed", "mode", "batch", "record_every", "compile", "compile_backend", "device"):
         value = getattr(args, flag, None)
         if value is not None:
             overrides[flag] = value
+    if getattr(args, "compile_backend", None) is not None and getattr(args, "compile", None) is None:
+        overrides["compile"] = True
     return get_scenario(args.scenario, **overrides)
 
 
@@ -64,6 +66,11 @@ def _add_scenario(p: argparse.ArgumentParser) -> None:
                    help="run the step's torch parts through torch.compile (the scenario's setting by default, off "
                         "in the shipped ones): the same trajectories to round-off, faster per step, a one-off "
                         "compile of seconds per structure and process, cached on disk for later processes")
+    p.add_argument("--compile-backend", choices=("inductor", "aoti"), default=None,
+                   help="what --compile uses (implies it): inductor (torch.compile, the default) or aoti (the step's "
+                        "halves exported as pure functions with torch.export and built by AOTInductor, cached on "
+                        "disk in $AICBF_CACHE_DIR or ~/.cache/aicbf-torch: a build of about a minute once per "
+                        "structure, seconds in later runs)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
 
 
@@ -86,13 +93,14 @@ def _add_device(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
+    from .scenarios import FAMILIES
+
+    patterns = {name: FAMILIES.get(name).pattern() for name in FAMILIES}
+    width = max(len(name) for name in [*SCENARIOS.names(), *patterns.values()])
     for name in SCENARIOS.names():
-        print(f"{name:28s} {SCENARIOS.get(name)().description}")
-    print(f"{'random-N[/full-output]':28s} N external UAVs with seeded random starts and goals (--seed S)")
-    print(f"{'maneuver-N[/full-output]':28s} the same with seeded time-varying maneuvers (--seed S)")
-    print(f"{'swarm-circle-M[/full-output]':31s} M controlled UAVs on a circle swap to the antipodal points (--seed S)")
-    print(f"{'swarm-crossing-M[/full-output]':31s} M controlled UAVs in two flows crossing at right angles (--seed S)")
-    print(f"{'swarm-random-M[/full-output]':31s} M controlled UAVs with random starts and goals (--seed S)")
+        print(f"{name:{width}s} {SCENARIOS.get(name)().description}")
+    for name in FAMILIES.in_order():
+        print(f"{patterns[name]:{width}s} {FAMILIES.get(name).description}")
     return 0
 
 
@@ -105,6 +113,17 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 def _print_compile(cfg: ScenarioConfig) -> None:
     if not cfg.compile:
+        return
+    if cfg.compile_backend == "aoti":
+        from .exporting import export_records
+
+        for record in export_records():
+            if record.failed:
+                print(f"exporting {record.name} failed, it ran eagerly: {record.failed}")
+            elif record.paths:
+                how = f"built in {record.build_s:.1f} s" if record.built else "read from the cache"
+                print(f"exported {record.name} in {record.export_s:.1f} s, AOTInductor package {how}: "
+                      + ", ".join(str(p) for p in record.paths))
         return
     from .compiling import compile_failures, compile_seconds
 
@@ -367,8 +386,9 @@ def _montecarlo_preflight(args: argparse.Namespace, seeds: list[int], modes: lis
     from .scenarios import family_of
 
     if family_of(args.family) is None:
-        raise ConfigError(f"{args.family!r} is not a seeded family; use random, random-N, maneuver or maneuver-N, "
-                          "or swarm-circle-M, swarm-crossing-M, swarm-random-M (each also /full-output)")
+        from .scenarios.families import family_patterns
+
+        raise ConfigError(f"{args.family!r} is not a seeded family; use one of {family_patterns()}")
     reserved = sorted(set(overrides) & set(RESERVED))
     if reserved:
         raise ConfigError(f"setting(s) {reserved} are set by the Monte Carlo itself; use --seeds, --modes and --T")

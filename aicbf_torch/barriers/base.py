@@ -68,19 +68,6 @@ class Barrier:
         """``zhat''`` ``(B, N, n)`` used by a relative-degree-2 row when none is given: zero."""
         return torch.zeros_like(zhat_dot)
 
-    @classmethod
-    def from_settings(
-        cls,
-        *,
-        r_min: float,
-        alpha1: ClassK | None,
-        position_indices: tuple[int, ...],
-        velocity_indices: tuple[int, ...],
-        norm_eps: float,
-    ) -> Barrier:
-        """Build from the controller's settings; subclasses take what they need."""
-        return cls()
-
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
 

@@ -12,6 +12,7 @@ import math
 import torch
 
 from ..exceptions import ConfigError
+from ..registry import select_options
 from .base import BARRIERS, Barrier
 from .class_k import ClassK, CubicClassK, LinearClassK
 from .norms import NORM_EPS, safe_norm
@@ -76,18 +77,6 @@ class AICBF(Barrier):
         hx = d / root.unsqueeze(-1)  # (B, N, n)
         h = (norm - margin - self.r_min) if slope else (norm - self.r_min)
         return hx, -hx, slope, h
-
-    @classmethod
-    def from_settings(
-        cls,
-        *,
-        r_min: float,
-        alpha1: ClassK | None,
-        position_indices: tuple[int, ...],
-        velocity_indices: tuple[int, ...],
-        norm_eps: float,
-    ) -> Barrier:
-        return cls(r_min, norm_eps=norm_eps)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(r_min={self.r_min})"
@@ -235,24 +224,6 @@ class PositionHOCBF(Barrier):
         out[..., _indexer(self.position_indices)] = zhat_dot[..., _indexer(self.velocity_indices)]
         return out
 
-    @classmethod
-    def from_settings(
-        cls,
-        *,
-        r_min: float,
-        alpha1: ClassK | None,
-        position_indices: tuple[int, ...],
-        velocity_indices: tuple[int, ...],
-        norm_eps: float,
-    ) -> Barrier:
-        return cls(
-            r_min,
-            alpha1=alpha1,
-            position_indices=position_indices,
-            velocity_indices=velocity_indices,
-            norm_eps=norm_eps,
-        )
-
     def __repr__(self) -> str:
         return f"PositionHOCBF(r_min={self.r_min}, alpha1={self.alpha1!r})"
 
@@ -265,20 +236,22 @@ def _indexer(indices: tuple[int, ...]) -> slice | list[int]:
     return list(indices)
 
 
-def make_barrier(
-    name: str,
-    *,
-    r_min: float = 0.5,
-    alpha1: ClassK | None = None,
-    position_indices: tuple[int, ...] = (0, 1),
-    velocity_indices: tuple[int, ...] = (2, 3),
-    norm_eps: float = NORM_EPS,
-) -> Barrier:
-    """The barrier registered as ``name`` (``aicbf``, ``cbf``, ``none``, ``position_hocbf``, ...)."""
-    return BARRIERS.get(name).from_settings(
-        r_min=r_min,
-        alpha1=alpha1,
-        position_indices=tuple(position_indices),
-        velocity_indices=tuple(velocity_indices),
-        norm_eps=norm_eps,
-    )
+BARRIER_CONTEXT = ("r_min", "alpha1", "position_indices", "velocity_indices", "norm_eps")
+"""What :func:`make_barrier` offers every barrier; a barrier's constructor takes the ones it declares."""
+
+
+def make_barrier(name: str, *, options: dict | None = None, **context: object) -> Barrier:
+    """The barrier registered as ``name`` (``aicbf``, ``cbf``, ``none``, ``position_hocbf``, ...), built with the
+    settings of ``context`` (keys of :data:`BARRIER_CONTEXT`; the controller passes ``r_min``, ``alpha1``,
+    ``position_indices`` and ``velocity_indices``) its constructor declares and the barrier's own ``options``
+    (``controller.barrier_options``; :func:`~aicbf_torch.registry.select_options`)."""
+    unknown = sorted(set(context) - set(BARRIER_CONTEXT))
+    if unknown:
+        raise ConfigError(f"make_barrier got {unknown}, which no barrier is offered; the shared settings are "
+                          f"{', '.join(BARRIER_CONTEXT)}, a barrier's own go in options={{...}}")
+    cls = BARRIERS.get(name)
+    for key in ("position_indices", "velocity_indices"):
+        if key in context:
+            context[key] = tuple(context[key])
+    labels = {key: f"controller.{key}" for key in BARRIER_CONTEXT}
+    return cls(**select_options("barrier", name, cls, 0, context, {}, extra=options, strict=False, labels=labels))

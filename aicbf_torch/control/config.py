@@ -44,7 +44,9 @@ class ControllerConfig:
     """Settings of :class:`aicbf_torch.control.SafetyController`.
 
     Attributes:
-        barrier: registered barrier name (``aicbf``, ``cbf``, ``none``, ``position_hocbf``).
+        barrier: registered barrier name (``aicbf``, ``cbf``, ``none``, ``position_hocbf``, or one a user
+            registered in :data:`~aicbf_torch.barriers.base.BARRIERS`).
+        barrier_options: further options of a registered barrier, by the names its constructor declares.
         solver: ``piqp`` (default, called directly), any name in ``qpsolvers.available_solvers``,
             ``torch_batched`` (all scenarios' QPs in one batched torch interior point, see
             :mod:`aicbf_torch.control.batched_qp`) or ``auto`` (PIQP below
@@ -84,6 +86,7 @@ class ControllerConfig:
     """
 
     barrier: str = "aicbf"
+    barrier_options: dict[str, Any] = field(default_factory=dict)
     solver: str = "piqp"
     p: float = 0.5
     clf: str = "lyapunov"

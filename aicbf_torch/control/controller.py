@@ -110,6 +110,7 @@ class SafetyController:
                 alpha1=alpha1,
                 position_indices=cfg.position_indices,
                 velocity_indices=cfg.velocity_indices,
+                options=cfg.barrier_options,
             )
         else:
             self.barrier = as_barrier(barrier)

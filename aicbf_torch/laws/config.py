@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
 
-from ..exceptions import ConfigError
 from ..observers.bank import ObserverBank
+from ..registry import select_options
+
+LAW_SETTINGS = ("alpha", "delta_th", "max_iters", "rho", "sigma", "w_max")
+"""The settings of :class:`LawConfig` a registered law receives when its constructor declares them."""
 
 
 @dataclass
@@ -29,6 +33,7 @@ class LawConfig:
         derivative_tau: time constant [s] of the ``filtered`` derivative.
         sigma: sigma-modification leak ``theta' = ... - sigma theta`` [1/s] (0: off).
         w_max: projection radius of each agent's parameters, ``|theta_i| <= w_max`` (unset: none).
+        options: further options of a registered law, by the names its constructor declares.
     """
 
     name: str = "paper"
@@ -40,19 +45,23 @@ class LawConfig:
     derivative_tau: float = 0.05
     sigma: float = 0.0
     w_max: float | None = None
+    options: dict[str, Any] = field(default_factory=dict)
 
     def build(self, bank: ObserverBank, dt: float):
-        """``(law, derivative_estimator)`` for ``bank`` and control step ``dt``."""
-        from . import build_derivative, build_law
+        """``(law, derivative_estimator)`` for ``bank`` and control step ``dt``: each registered class receives the
+        settings its constructor declares (:func:`~aicbf_torch.registry.select_options`)."""
+        from . import LAWS, build_derivative, build_law
+        from .derivatives import DERIVATIVES
 
-        options: dict = dict(alpha=self.alpha, dt=dt, delta_th=self.delta_th, max_iters=self.max_iters,
-                             sigma=self.sigma, w_max=self.w_max)
-        if self.name == "static":
-            options["rho"] = self.rho
-        elif self.rho != 0.0:
-            raise ConfigError(f"rho (e-modification) applies to law='static', not to law={self.name!r}")
-        law = build_law(self.name, bank, **options)
-        extra = {"tau": self.derivative_tau} if self.derivative == "filtered" else {}
+        defaults = {f.name: f.default for f in fields(LawConfig)}
+        shared = {k: getattr(self, k) for k in LAW_SETTINGS}
+        options = select_options("law", self.name, LAWS.get(self.name), 1, shared,
+                                 {k: defaults[k] for k in LAW_SETTINGS}, extra=self.options,
+                                 labels={k: f"law.{k}" for k in LAW_SETTINGS}, given=("dt",))
+        law = build_law(self.name, bank, dt=dt, **options)
+        extra = select_options("derivative estimator", self.derivative, DERIVATIVES.get(self.derivative), 1,
+                               {"tau": self.derivative_tau}, {"tau": defaults["derivative_tau"]},
+                               labels={"tau": "law.derivative_tau"})
         return law, build_derivative(self.derivative, dt, **extra)
 
     def to_dict(self) -> dict:

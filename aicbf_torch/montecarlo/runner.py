@@ -206,13 +206,23 @@ SINGLE_AGENT_T = 15.0
 def default_T(family: str) -> float:
     """The Monte Carlo's default duration [s] for ``family``: a swarm family's own ``T`` (long enough for the
     crowd to pass, :func:`aicbf_torch.scenarios.swarm.swarm_scenario`), else :data:`SINGLE_AGENT_T`."""
-    from ..scenarios.swarm import swarm_family_of, swarm_scenario
+    from ..scenarios.families import parse_family
 
-    parsed = swarm_family_of(family)
-    if parsed is None:
+    parsed = parse_family(family)
+    if parsed is None or not parsed[0].swarm:
         return SINGLE_AGENT_T
-    name, m, full_output = parsed
-    return float(swarm_scenario(name, m, full_output=full_output).T)
+    kind, m, full_output = parsed
+    return float(kind.build(m, 0, full_output).T)
+
+
+def _registered_in_this_process(family: str) -> str | None:
+    """The module that registered ``family`` when it is not part of the toolkit (worker processes do not import
+    it), else ``None``."""
+    from ..scenarios.families import parse_family
+
+    parsed = parse_family(family)
+    module = getattr(parsed[0].build, "__module__", None) or "" if parsed is not None else ""
+    return None if parsed is None or module.startswith("aicbf_torch.") else module or "an unknown module"
 
 
 def run_montecarlo(
@@ -253,8 +263,14 @@ def run_montecarlo(
     modes = list(dict.fromkeys(modes))
 
     if family_of(family) is None:
-        raise ConfigError(f"{family!r} is not a seeded family; use random, random-N, maneuver or maneuver-N, or "
-                          "swarm-circle-M, swarm-crossing-M, swarm-random-M (each also /full-output)")
+        from ..scenarios.families import family_patterns
+
+        raise ConfigError(f"{family!r} is not a seeded family; use one of {family_patterns()}")
+    registered_here = _registered_in_this_process(family)
+    if registered_here and (workers > 1 or backend != "local"):
+        raise ConfigError(f"family {family!r} was registered in this process ({registered_here}); worker processes "
+                          "import only the toolkit and would not know it: run it with workers=1 and "
+                          "backend='local'")
     if not modes:
         raise ConfigError("no modes given; e.g. --modes oracle,raicbf")
     for m in modes:

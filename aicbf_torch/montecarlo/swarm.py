@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import statistics
 
-from ..scenarios.swarm import swarm_family_of
+from ..scenarios.families import parse_family
 from .report import _fmt
 from .stats import aggregate, wilson_interval
 
@@ -27,7 +27,9 @@ SWARM_ROW_KEYS = (
 
 
 def is_swarm_family(name: str) -> bool:
-    return swarm_family_of(name) is not None
+    """Whether ``name`` is a scenario of a registered swarm family."""
+    parsed = parse_family(name)
+    return parsed is not None and parsed[0].swarm
 
 
 def swarm_aggregate(rows: list[dict]) -> dict:

@@ -1,8 +1,8 @@
 """Scenarios: the config dataclasses and the registry of shipped scenarios."""
 
 from .config import MODES, PAPER_MODES, ExternalConfig, ScenarioConfig, parse_value
+from .families import FAMILIES, Family, parse_family, register_family
 from .library import (
-    FAMILIES,
     MIN_GOAL_CLEARANCE,
     SCENARIOS,
     family_of,
@@ -22,6 +22,9 @@ __all__ = [
     "MODES",
     "SCENARIOS",
     "ExternalConfig",
+    "Family",
+    "parse_family",
+    "register_family",
     "ScenarioConfig",
     "fig11",
     "get_scenario",

@@ -73,9 +73,10 @@ class ScenarioConfig:
     ``safety_radius`` is the true position distance below which the simulator counts a collision.
     ``batch`` runs that many copies; with ``batch_jitter > 0`` each copy's external starts are
     shifted by seeded uniform noise of that size (copy 0 unshifted). ``compile`` runs the step's two
-    torch halves (:class:`~aicbf_torch.sim.step.ControlHalf`, :class:`~aicbf_torch.sim.step.Plant`)
-    through ``torch.compile`` (built once per structure in a process; the same trajectories as eager to
-    round-off). ``record_every`` keeps every k-th step in the record (the summary's metrics still fold
+    torch halves (:class:`~aicbf_torch.sim.step.ControlHalf`, :class:`~aicbf_torch.sim.step.PlantWithInside`)
+    through ``torch.compile`` (built once per structure in a process) or, with ``compile_backend = "aoti"``,
+    as pure exported programs built by AOTInductor and cached on disk; either gives the eager trajectories to
+    round-off. ``record_every`` keeps every k-th step in the record (the summary's metrics still fold
     in every step).
 
     Attributes:
@@ -84,7 +85,10 @@ class ScenarioConfig:
         T: duration of the run [s].
         dt: control step [s]: the input and the learned weights are held over it (zero-order hold).
         integrator: ``rk4`` (default) or ``euler``, for the local agent, the external agents and the observers.
-        compile: run the step's two torch halves through ``torch.compile``.
+        compile: run the step's two torch halves compiled (``compile_backend``).
+        compile_backend: ``inductor`` (``torch.compile``, built once per structure and process) or ``aoti``
+            (each half exported as a pure function of its inputs and weights with ``torch.export``, built by
+            AOTInductor and cached on disk, :mod:`aicbf_torch.exporting`).
         record_every: keep every k-th step in the record (the summary's metrics still see every step).
         weight_snapshot_every: steps between the snapshots of the observers' weights (figures, stability).
         seed: draws the random families' geometry and the batch jitter.
@@ -116,6 +120,7 @@ class ScenarioConfig:
     dt: float = 0.01
     integrator: str = "rk4"
     compile: bool = False
+    compile_backend: str = "inductor"
     record_every: int = 1
     weight_snapshot_every: int = 50
     seed: int = 0
@@ -151,6 +156,9 @@ class ScenarioConfig:
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+        if self.compile_backend not in COMPILE_BACKENDS:
+            raise ConfigError(f"compile_backend {self.compile_backend!r} is unknown; "
+                              f"valid: {', '.join(COMPILE_BACKENDS)}")
         if self.dtype not in ("float32", "float64"):
             raise ConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         _check_device_name(self.device)
@@ -217,7 +225,9 @@ class ScenarioConfig:
             implausible = "warn" if perfect else "fallback"
         if hold == "auto":
             hold = "on" if self.mode == "oracle" and not perfect else "off"
-        return dataclasses.replace(self.controller, barrier=barrier, on_implausible=implausible, hold_margin=hold)
+        options = self.controller.barrier_options if barrier == self.controller.barrier else {}
+        return dataclasses.replace(self.controller, barrier=barrier, barrier_options=options,
+                                   on_implausible=implausible, hold_margin=hold)
 
     @property
     def safety_barrier_name(self) -> str:
@@ -225,6 +235,11 @@ class ScenarioConfig:
         paper's full-state barrier (``aicbf``, margin zero) when the configuration names a mode."""
         barrier = self.controller.barrier
         return "aicbf" if barrier in PAPER_MODES else barrier
+
+    @property
+    def safety_barrier_options(self) -> dict:
+        """``controller.barrier_options`` where :attr:`safety_barrier_name` is the configured barrier, else none."""
+        return self.controller.barrier_options if self.safety_barrier_name == self.controller.barrier else {}
 
     @property
     def drops_margin(self) -> bool:
@@ -281,6 +296,8 @@ class ScenarioConfig:
 
 DEVICE_TYPES = ("cpu", "cuda", "mps")
 """The torch device types a scenario may name (``cuda`` and ``cuda:I`` for one GPU)."""
+COMPILE_BACKENDS = ("inductor", "aoti")
+"""What ``ScenarioConfig.compile`` compiles with: ``torch.compile`` or ``torch.export`` + AOTInductor."""
 
 
 def _check_device_name(device: Any) -> None:

@@ -17,7 +17,8 @@ from ..laws.config import LawConfig
 from ..observers.config import FULL_STATE_C, POSITIONS_C, ObserverConfig
 from ..registry import Registry
 from .config import ExternalConfig, ScenarioConfig
-from .swarm import SWARM_FAMILIES, swarm_family_of, swarm_scenario
+from .families import family_patterns, parse_family, register_family
+from .swarm import SWARM_FAMILIES, swarm_scenario
 
 SCENARIOS: Registry[Callable[[], ScenarioConfig]] = Registry("scenario")
 
@@ -150,27 +151,23 @@ def random_scenario(n_agents: int = 4, seed: int = 0, full_output: bool = False,
     return cfg
 
 
-FAMILIES = ("random", "maneuver")
-"""Seeded scenario families: ``random``/``maneuver`` (4 UAVs), ``random-N``/``maneuver-N``, each also
-``/full-output``; ``get_scenario(name, seed=S)`` draws seed ``S``."""
-
-
 def family_of(name: str) -> tuple[str, int, bool] | None:
-    """``(family, n_agents, full_output)`` of a family scenario name, or ``None`` for a fixed scenario; for a
-    swarm family (``swarm-circle-M`` etc.) ``n_agents`` is the number M of controlled agents."""
-    swarm = swarm_family_of(name)
-    if swarm is not None:
-        return swarm
-    base, _, suffix = name.partition("/")
-    if suffix not in ("", "full-output"):
-        return None
-    for family in FAMILIES:
-        if base == family:
-            return family, 4, suffix == "full-output"
-        prefix = family + "-"
-        if base.startswith(prefix) and base[len(prefix):].isdigit() and int(base[len(prefix):]) >= 1:
-            return family, int(base[len(prefix):]), suffix == "full-output"
-    return None
+    """``(family, n_agents, full_output)`` of a family scenario name (a family of
+    :data:`~aicbf_torch.scenarios.families.FAMILIES`), or ``None`` for a fixed scenario; for a swarm family
+    (``swarm-circle-M`` etc.) ``n_agents`` is the number M of controlled agents."""
+    parsed = parse_family(name)
+    return None if parsed is None else (parsed[0].name, parsed[1], parsed[2])
+
+
+register_family("random", lambda n, seed, full: random_scenario(n, seed=seed, full_output=full),
+                "N external UAVs with seeded random starts and goals (--seed S)", default_size=4)
+register_family("maneuver", lambda n, seed, full: random_scenario(n, seed=seed, full_output=full, maneuver=True),
+                "the same with seeded time-varying maneuvers (--seed S)", default_size=4)
+for _family, _text in zip(SWARM_FAMILIES, ("M controlled UAVs on a circle swap to the antipodal points (--seed S)",
+                                           "M controlled UAVs in two flows crossing at right angles (--seed S)",
+                                           "M controlled UAVs with random starts and goals (--seed S)"), strict=True):
+    register_family(_family, lambda m, seed, full, f=_family: swarm_scenario(f, m, seed=seed, full_output=full),
+                    _text, swarm=True)
 
 
 for _name, _factory in (
@@ -190,26 +187,23 @@ SCENARIOS.add("maneuver/full-output", lambda: random_scenario(full_output=True, 
 def get_scenario(name: str, /, **overrides: object) -> ScenarioConfig:
     """A fresh config of scenario ``name``; ``overrides`` are dotted keys, e.g. ``{"law.alpha": 2.0}``.
 
-    ``random-N`` / ``maneuver-N`` give the seeded families with ``N`` agents; for a family,
+    ``random-N`` / ``maneuver-N`` (and every registered family, :func:`~aicbf_torch.scenarios.families.register_family`)
+    give the seeded families with ``N`` agents; for a family,
     ``seed=S`` draws its geometry from seed ``S`` (for a fixed scenario it only sets ``config.seed``).
     """
     overrides = dict(overrides)
-    family = family_of(name)
+    family = parse_family(name)
     if family is not None:
         kind, n_agents, full_output = family
         seed = overrides.pop("seed", 0)
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
-        if kind in SWARM_FAMILIES:
-            cfg = swarm_scenario(kind, n_agents, seed=seed, full_output=full_output)
-        else:
-            cfg = random_scenario(n_agents, seed=seed, full_output=full_output, maneuver=kind == "maneuver")
+        cfg = kind.build(n_agents, seed, full_output)
     elif name in SCENARIOS:
         cfg = SCENARIOS.get(name)()
     else:
         raise UnknownNameError(
             f"unknown scenario {name!r}; valid scenarios: {', '.join(SCENARIOS.names())}, "
-            "and random-N[/full-output], maneuver-N[/full-output] for N random external UAVs, "
-            "swarm-circle-M, swarm-crossing-M, swarm-random-M[/full-output] for M controlled UAVs"
+            f"and the seeded families {family_patterns()} (N external or M controlled UAVs)"
         )
     return cfg.with_overrides(overrides) if overrides else cfg

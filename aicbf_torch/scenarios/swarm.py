@@ -154,16 +154,12 @@ class SwarmConfig(ScenarioConfig):
 
 
 def swarm_family_of(name: str) -> tuple[str, int, bool] | None:
-    """``(family, M, full_output)`` of a swarm family name such as ``swarm-circle-16/full-output``, else ``None``."""
-    base, _, suffix = name.partition("/")
-    if suffix not in ("", "full-output"):
-        return None
-    for family in SWARM_FAMILIES:
-        prefix = family + "-"
-        tail = base[len(prefix):]
-        if base.startswith(prefix) and tail.isdigit() and int(tail) >= 1:
-            return family, int(tail), suffix == "full-output"
-    return None
+    """``(family, M, full_output)`` of a swarm family name such as ``swarm-circle-16/full-output`` (any registered
+    swarm family, :mod:`aicbf_torch.scenarios.families`), else ``None``."""
+    from .families import parse_family
+
+    parsed = parse_family(name)
+    return None if parsed is None or not parsed[0].swarm else (parsed[0].name, parsed[1], parsed[2])
 
 
 def _state(p: np.ndarray) -> list[float]:

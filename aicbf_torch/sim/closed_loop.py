@@ -44,17 +44,18 @@ from ..control.rows import RowsAndCLF
 from ..dynamics.external import ExternalUAVs
 from ..dynamics.local import LOCAL_MODELS
 from ..exceptions import ConfigError, ShapeError
+from ..exporting import exported
 from ..laws.base import ObserverLaw, viewable
 from ..laws.derivatives import OutputDerivative
 from ..modes import ROBUST_MODES
 from ..observers.bank import ObserverBank
 from ..resources import check_resources
 from ..sensing import Reading, Sensor, stream_seed
-from .metrics import RunningMetrics, distances_inside
+from .metrics import RunningMetrics
 from .record import SimulationRecord
 from .robust import RobustSignals, RobustSource, TrueStateSource
 from .signals import SignalSource
-from .step import ControlHalf, Plant, true_pair_values
+from .step import ControlHalf, Plant, PlantWithInside, true_pair_values
 
 if TYPE_CHECKING:
     from ..scenarios.config import ScenarioConfig
@@ -180,6 +181,7 @@ def build_simulation(
     else:
         safety_barrier = make_barrier(
             config.safety_barrier_name,
+            options=config.safety_barrier_options,
             r_min=controller_cfg.r_min,
             alpha1=make_class_k(controller_cfg.hocbf_class_k, controller_cfg.hocbf_gain),
             position_indices=controller_cfg.position_indices,
@@ -289,7 +291,8 @@ class LoopParts:
     constants the loop reads.
 
     Attributes:
-        integrate: the integration step (:class:`~aicbf_torch.sim.step.Plant`) or its compiled forward.
+        integrate: the integration step with the least true pair distance inside it
+            (:class:`~aicbf_torch.sim.step.PlantWithInside`) or its compiled or exported forward.
         control: the control half (:class:`~aicbf_torch.sim.step.ControlHalf`) of the estimate and oracle
             modes, eager (``None`` in the robust modes).
         control_steady: ``control`` or its compiled forward, used once the output derivative exists and,
@@ -321,7 +324,7 @@ def prepare(sim: Simulation) -> LoopParts:
         sim.derivative.reset()
     if sim.sensor is not None:
         sim.sensor.reset()
-    plant = Plant(local, external, bank, cfg.integrator, cfg.dt)
+    plant = PlantWithInside(Plant(local, external, bank, cfg.integrator, cfg.dt), list(local.position_indices))
     barrier = controller.barrier
     uses_margin = barrier.produces_rows and barrier.uses_margin and not sim.drop_margin
     error_entries = getattr(barrier, "error_indices", None)
@@ -342,13 +345,15 @@ def prepare(sim: Simulation) -> LoopParts:
                               position_indices=list(local.position_indices), needs_rates=needs_rates,
                               optimizer_step=sim.law is not None and sim.law.has_hooks())
     compile_control = (cfg.compile and control is not None and not control.optimizer_step
-                       and (sim.law is None or (viewable(sim.law) and sim.law._extra_takes_params)))
-    if compile_control:
+                       and (sim.law is None or (sim.law._extra_takes_params
+                                                and (cfg.compile_backend == "aoti" or viewable(sim.law)))))
+    if compile_control and cfg.compile_backend == "inductor":
         control.use_view()
+    build = exported if cfg.compile_backend == "aoti" else compiled
     return LoopParts(
-        integrate=compiled(plant) if cfg.compile else plant,
+        integrate=build(plant) if cfg.compile else plant,
         control=control,
-        control_steady=compiled(control) if compile_control else control,
+        control_steady=build(control) if compile_control else control,
         robust=robust,
         uses_margin=uses_margin,
         error_entries=None if error_entries is None else list(error_entries),
@@ -617,13 +622,11 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
             if k == steps:
                 break
         with section("integrate"):
-            x_next, z_next, zhat_next = parts.integrate(x, z, bank.zhat, u, tt, z_dot, zhat_dot, held)
+            t_next = torch.tensor(t + cfg.dt, dtype=x.dtype, device=x.device)
+            x_next, z_next, zhat_next, inside = parts.integrate(x, z, bank.zhat, u, tt, t_next, z_dot, zhat_dot,
+                                                                held)
             bank.zhat.copy_(zhat_next)
         with section("metrics"):
-            t_next = torch.tensor(t + cfg.dt, dtype=x.dtype, device=x.device)
-            inside = distances_inside(x[:, pos], x_next[:, pos], sim.local(x, u)[:, pos], sim.local(x_next, u)[:, pos],
-                                      z[..., pos], z_next[..., pos], z_dot[..., pos],
-                                      external(z_next, t_next)[..., pos], cfg.dt)
             metrics.update_inside(inside, t)
         x, z = x_next, z_next
         t = (k + 1) * cfg.dt

@@ -24,6 +24,7 @@ from ..control.rows import RowsAndCLF
 from ..laws.base import LawStepResult, ObserverLaw, law_view
 from ..observers.bank import ObserverBank
 from .integrators import INTEGRATORS
+from .metrics import distances_inside
 from .signals import MarginHistory, SignalSource
 
 
@@ -76,6 +77,34 @@ class Plant(nn.Module):
         if self.takes_k1:
             return self.step_fn(fn, t, (x, z, zhat), self.dt, k1=k1)
         return self.step_fn(fn, t, (x, z, zhat), self.dt)
+
+
+class PlantWithInside(nn.Module):
+    """:class:`Plant`'s step followed by the least true pair distance inside it
+    (:func:`~aicbf_torch.sim.metrics.distances_inside`), so that both run in one graph when compiled.
+
+    ``forward(x, z, zhat, u, t, t_next, z_dot, zhat_dot, y_held) -> (x_next, z_next, zhat_next, inside (B, N))``
+    with ``t`` and ``t_next`` the times of the step's start and end (0-d tensors).
+
+    Args:
+        plant: the :class:`Plant`.
+        position_indices: the position entries of the local and external states.
+    """
+
+    def __init__(self, plant: Plant, position_indices: list[int]) -> None:
+        super().__init__()
+        self.plant = plant
+        self.position_indices = list(position_indices)
+
+    def forward(self, x: torch.Tensor, z: torch.Tensor, zhat: torch.Tensor, u: torch.Tensor, t: torch.Tensor,
+                t_next: torch.Tensor, z_dot: torch.Tensor, zhat_dot: torch.Tensor,
+                y_held: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        plant, pos = self.plant, self.position_indices
+        x_next, z_next, zhat_next = plant(x, z, zhat, u, t, z_dot, zhat_dot, y_held)
+        inside = distances_inside(x[:, pos], x_next[:, pos], plant.local(x, u)[:, pos], plant.local(x_next, u)[:, pos],
+                                  z[..., pos], z_next[..., pos], z_dot[..., pos],
+                                  plant.external(z_next, t_next)[..., pos], plant.dt)
+        return x_next, z_next, zhat_next, inside
 
 
 def _accepts_k1(step_fn: Callable) -> bool:
@@ -176,4 +205,4 @@ class ControlHalf(nn.Module):
         return out, history
 
 
-__all__ = ["ControlHalf", "Plant", "true_pair_values"]
+__all__ = ["ControlHalf", "Plant", "PlantWithInside", "true_pair_values"]

@@ -297,7 +297,8 @@ def build_swarm(config: SwarmConfig, *, scenarios: Sequence[SwarmConfig] | None 
             controller.reciprocal = share < 1.0
         elif cfg.mode != "oracle":  # under half the oracle, which reads the others' accelerations, splits nothing
             controller.share = share
-    safety_barrier = make_barrier(cfg.safety_barrier_name, r_min=controller_cfg.r_min,
+    safety_barrier = make_barrier(cfg.safety_barrier_name, options=cfg.safety_barrier_options,
+                                  r_min=controller_cfg.r_min,
                                   alpha1=make_class_k(controller_cfg.hocbf_class_k, controller_cfg.hocbf_gain),
                                   position_indices=controller_cfg.position_indices,
                                   velocity_indices=controller_cfg.velocity_indices)

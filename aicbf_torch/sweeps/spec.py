@@ -151,9 +151,23 @@ class Sweep:
         }
 
 
+_NEWER_DEFAULTS = (
+    (None, "compile_backend", "inductor"),
+    ("observer", "options", {}),
+    ("law", "options", {}),
+    ("controller", "barrier_options", {}),
+)
+"""Settings added after the first sweeps, left out of :func:`config_hash` at their defaults."""
+
+
 def config_hash(cfg: ScenarioConfig, analysis: Mapping[str, Any] | None = None) -> str:
     """A stable 16-hex-digit id of a configuration: SHA-256 of its canonical JSON (and ``analysis``)."""
-    doc = {"config": cfg.to_dict(), "analysis": dict(analysis or {})}
+    config = cfg.to_dict()
+    for section, key, default in _NEWER_DEFAULTS:  # settings added later leave the ids of older runs as they were
+        where = config if section is None else config.get(section, {})
+        if key in where and where[key] == default:
+            del where[key]
+    doc = {"config": config, "analysis": dict(analysis or {})}
     text = json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
