@@ -345,9 +345,11 @@ def plant_call_stages(cfg: ScenarioConfig, repeats: int = 300) -> dict[str, Any]
     return out
 
 
-def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0, peer: bool = True) -> dict[str, Any]:
+def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0, peer: bool = True,
+              export: bool = True) -> dict[str, Any]:
     """Run every measurement (see the module docstring); ``quick`` and ``scale`` shorten the runs; ``peer``
-    runs the JAX peer when it is installed."""
+    runs the JAX peer when it is installed; ``export`` the exported (AOTInductor) stages, whose cold builds
+    take about a minute each."""
     if threads is not None:
         torch.set_num_threads(threads)
     started = time.perf_counter()
@@ -364,7 +366,7 @@ def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0, 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         cfg1 = base.replace(T=steps(400) * dt)
-        out["b1"] = _stages(cfg1, repeats, breakdown=True, exported=True)
+        out["b1"] = _stages(cfg1, repeats, breakdown=True, exported=export)
         ctl_cfg = cfg1.controller_config()
         log = _QPLog(ctl_cfg.p)
         _run_once(cfg1, timer=log)
@@ -376,11 +378,11 @@ def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0, 
         )
         B = 1024
         cfgb = base.replace(T=steps(20) * dt, batch=B, batch_jitter=0.05).with_overrides({"controller.solver": "auto"})
-        b1024 = _stages(cfgb, repeats, exported=True)
+        b1024 = _stages(cfgb, repeats, exported=export)
         solver = closed_loop.build_simulation(cfgb.replace(T=cfgb.dt)).controller.qp.backend(B)
         out["b1024"] = {**b1024, "per_scenario_us": b1024["best"] / B, "solver": solver}
         cfgn = get_scenario("random-64", seed=0).replace(T=steps(200) * dt)
-        out["n64"] = _stages(cfgn, repeats, exported=True)
+        out["n64"] = _stages(cfgn, repeats, exported=export)
         mlp = base.with_overrides({"observer.network": "mlp"}).replace(T=steps(200) * dt)
         out["mlp"] = _stages(mlp, repeats)
         fb_cfg = base.replace(T=steps(200) * dt)
@@ -406,7 +408,9 @@ def run_bench(quick: bool = False, threads: int | None = 1, scale: float = 1.0, 
     out["ratios"] = {**ratios, "b1_over_jax_loop": over(b1, "b1_loop_us"),
                      "b1_over_bare_piqp": b1 / out["bare_piqp_us"],
                      "eager_over_compiled_b1": out["b1"]["eager"]["step_us"] / out["b1"]["compiled"]["step_us"],
-                     "eager_over_exported_b1": out["b1"]["eager"]["step_us"] / out["b1"]["exported"]["steady_step_us"]}
+                     **({"eager_over_exported_b1":
+                         out["b1"]["eager"]["step_us"] / out["b1"]["exported"]["steady_step_us"]}
+                        if "exported" in out["b1"] else {})}
     out["targets"] = {
         k: {"target": f"{op} {v}", "measured": ratios[k],
             "met": None if ratios[k] is None else (ratios[k] <= v if op == "<=" else ratios[k] >= v)}
@@ -482,7 +486,8 @@ def _format(result: dict[str, Any]) -> str:
 
 
 def _bench_main(args: argparse.Namespace) -> int:
-    result = run_bench(quick=args.quick, threads=args.threads, scale=args.scale, peer=not args.no_peer)
+    result = run_bench(quick=args.quick, threads=args.threads, scale=args.scale, peer=not args.no_peer,
+                       export=not args.no_export)
     text = json.dumps(result, indent=2)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -502,6 +507,8 @@ def add_bench_command(subparsers: argparse._SubParsersAction) -> argparse.Argume
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--scale", type=float, default=1.0, help="multiply every run's step count")
     parser.add_argument("--no-peer", action="store_true", help="skip the JAX peer")
+    parser.add_argument("--no-export", action="store_true",
+                        help="skip the exported (AOTInductor) stages and their cold builds of about a minute each")
     parser.set_defaults(func=_bench_main)
     return parser
 

@@ -17,7 +17,7 @@ def test_bench_command_writes_every_key(tmp_path, capsys):
     parser = argparse.ArgumentParser(prog="aicbf")
     add_bench_command(parser.add_subparsers())
     out = tmp_path / "bench.json"
-    args = parser.parse_args(["bench", "--quick", "--scale", "0.05", "--no-peer", "--out", str(out)])
+    args = parser.parse_args(["bench", "--quick", "--scale", "0.05", "--no-peer", "--no-export", "--out", str(out)])
     assert args.func(args) == 0
     result = json.loads(out.read_text())
     assert set(result["targets"]) == set(TARGETS)
@@ -38,3 +38,26 @@ def test_bench_command_writes_every_key(tmp_path, capsys):
     assert "skipped" in result["jax_peer"]
     printed = capsys.readouterr().out
     assert "B=1 per step: eager" in printed and "b1_over_jax_scan" in printed
+
+
+@pytest.mark.slow
+def test_the_exported_stage_reports_its_costs_and_a_failed_build(monkeypatch):
+    """The bench's AOTInductor stage on a machine where the build fails: every time is measured, the failure
+    is reported, the user's package cache is left alone (a temporary one is used)."""
+    import torch
+
+    from aicbf_torch import bench, exporting
+    from aicbf_torch.scenarios import get_scenario
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no C++ compiler found")
+
+    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", broken)
+    monkeypatch.setenv(exporting.CACHE_ENV, "/nonexistent/aicbf-cache")
+    with pytest.warns(RuntimeWarning, match="no C\\+\\+ compiler found"):
+        out = bench._exported_stage(get_scenario("paper/full-output", T=0.03), 1, breakdown=True)
+    assert out["step_us"] > 0 and out["steady_step_us"] > 0 and out["cold_run_s"] > 0 and out["warm_run_s"] > 0
+    assert out["build_s"] == 0 and out["export_s"] > 0
+    assert set(out["fell_back_to_eager"]) == {"ControlHalf", "PlantWithInside"}
+    assert out["breakdown_us"]["control"] > 0
+    assert exporting.cache_dir() == exporting.Path("/nonexistent/aicbf-cache/aoti")  # restored after the stage
