@@ -24,7 +24,7 @@ def _assert_compiled(*names):
     failed = compiling.compile_failures()
     assert not failed, f"fell back to eager: {failed}"
     built = {c.name for c in compiling._COMPILED.values() if c.compile_s is not None}
-    assert set(names or ("ControlHalf", "Plant")) <= built, built
+    assert set(names or ("ControlHalf", "PlantWithInside")) <= built, built
 
 
 def test_plant_step_is_the_joint_field_integrated():
