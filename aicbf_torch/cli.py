@@ -383,12 +383,9 @@ def _montecarlo_preflight(args: argparse.Namespace, seeds: list[int], modes: lis
     """Refuse bad settings, a device or a batch that cannot run, and a --update file without markers, up front."""
     from .montecarlo.runner import MONTECARLO_DEFAULTS, RESERVED
     from .resources import check_resources
-    from .scenarios import family_of
+    from .scenarios.families import require_family
 
-    if family_of(args.family) is None:
-        from .scenarios.families import family_patterns
-
-        raise ConfigError(f"{args.family!r} is not a seeded family; use one of {family_patterns()}")
+    require_family(args.family)
     reserved = sorted(set(overrides) & set(RESERVED))
     if reserved:
         raise ConfigError(f"setting(s) {reserved} are set by the Monte Carlo itself; use --seeds, --modes and --T")

@@ -215,16 +215,6 @@ def default_T(family: str) -> float:
     return float(kind.build(m, 0, full_output).T)
 
 
-def _registered_in_this_process(family: str) -> str | None:
-    """The module that registered ``family`` when it is not part of the toolkit (worker processes do not import
-    it), else ``None``."""
-    from ..scenarios.families import parse_family
-
-    parsed = parse_family(family)
-    module = getattr(parsed[0].build, "__module__", None) or "" if parsed is not None else ""
-    return None if parsed is None or module.startswith("aicbf_torch.") else module or "an unknown module"
-
-
 def run_montecarlo(
     family: str,
     seeds: Sequence[int],
@@ -257,18 +247,15 @@ def run_montecarlo(
         record_every: record decimation of each run (metrics use every step).
     """
     from ..modes import split_mode
-    from ..scenarios import family_of
+    from ..scenarios.families import require_family
 
     seeds = list(dict.fromkeys(int(s) for s in seeds))  # each seed and mode once, in the given order
     modes = list(dict.fromkeys(modes))
 
-    if family_of(family) is None:
-        from ..scenarios.families import family_patterns
-
-        raise ConfigError(f"{family!r} is not a seeded family; use one of {family_patterns()}")
-    registered_here = _registered_in_this_process(family)
-    if registered_here and (workers > 1 or backend != "local"):
-        raise ConfigError(f"family {family!r} was registered in this process ({registered_here}); worker processes "
+    kind = require_family(family)[0]
+    module = getattr(kind.build, "__module__", None) or "an unknown module"
+    if not module.startswith("aicbf_torch.") and (workers > 1 or backend != "local"):
+        raise ConfigError(f"family {family!r} was registered in this process ({module}); worker processes "
                           "import only the toolkit and would not know it: run it with workers=1 and "
                           "backend='local'")
     if not modes:

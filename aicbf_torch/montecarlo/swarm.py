@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import statistics
 
-from ..scenarios.families import parse_family
+from ..scenarios.swarm import swarm_family_of
 from .report import _fmt
 from .stats import aggregate, wilson_interval
 
@@ -28,8 +28,7 @@ SWARM_ROW_KEYS = (
 
 def is_swarm_family(name: str) -> bool:
     """Whether ``name`` is a scenario of a registered swarm family."""
-    parsed = parse_family(name)
-    return parsed is not None and parsed[0].swarm
+    return swarm_family_of(name) is not None
 
 
 def swarm_aggregate(rows: list[dict]) -> dict:

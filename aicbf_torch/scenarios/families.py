@@ -73,9 +73,17 @@ def parse_family(name: str) -> tuple[Family, int, bool] | None:
     return None
 
 
+def require_family(name: str) -> tuple[Family, int, bool]:
+    """:func:`parse_family` of ``name``, or a :class:`ConfigError` listing the registered families."""
+    parsed = parse_family(name)
+    if parsed is None:
+        raise ConfigError(f"{name!r} is not a seeded family; use one of {family_patterns()}")
+    return parsed
+
+
 def family_patterns() -> str:
     """The registered families' name patterns, for messages: ``random-N[/full-output], ...``."""
     return ", ".join(FAMILIES.get(key).pattern() for key in FAMILIES.in_order())
 
 
-__all__ = ["FAMILIES", "Family", "family_patterns", "parse_family", "register_family"]
+__all__ = ["FAMILIES", "Family", "family_patterns", "parse_family", "register_family", "require_family"]
