@@ -30,6 +30,7 @@ nav:
       - Environments: api/envs.md
 not_in_nav: |
   claims.json
+  javascripts/mathjax/README.md
 validation:
   links:
     not_found: warn
@@ -63,4 +64,4 @@ plugins:
             filters: ["!^_"]
 extra_javascript:
   - javascripts/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+  - javascripts/mathjax/tex-svg.js

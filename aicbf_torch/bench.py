@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from . import compiling
+from .bench_cli import add_bench_command
 from .control.problem import assemble
 from .control.qp import DEFAULT_SOLVER_OPTIONS
 from .scenarios import get_scenario
@@ -485,7 +486,8 @@ def _format(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _bench_main(args: argparse.Namespace) -> int:
+def bench_main(args: argparse.Namespace) -> int:
+    """Run ``aicbf bench`` with its parsed arguments (:func:`~aicbf_torch.bench_cli.add_bench_command`)."""
     result = run_bench(quick=args.quick, threads=args.threads, scale=args.scale, peer=not args.no_peer,
                        export=not args.no_export)
     text = json.dumps(result, indent=2)
@@ -498,19 +500,4 @@ def _bench_main(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_bench_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add ``aicbf bench [--out FILE.json] [--quick]`` to the CLI's subparsers."""
-    parser = subparsers.add_parser("bench", help="per-step cost of the closed loop, eager and compiled, against "
-                                   "the JAX peer; writes JSON")
-    parser.add_argument("--out", default=None, help="write the JSON result here")
-    parser.add_argument("--quick", action="store_true", help="short runs, one repeat (a smoke test, not figures)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    parser.add_argument("--scale", type=float, default=1.0, help="multiply every run's step count")
-    parser.add_argument("--no-peer", action="store_true", help="skip the JAX peer")
-    parser.add_argument("--no-export", action="store_true",
-                        help="skip the exported (AOTInductor) stages and their cold builds of about a minute each")
-    parser.set_defaults(func=_bench_main)
-    return parser
-
-
-__all__ = ["TARGETS", "add_bench_command", "machine_info", "measure", "replay_bare_piqp", "run_bench"]
+__all__ = ["TARGETS", "add_bench_command", "bench_main", "machine_info", "measure", "replay_bare_piqp", "run_bench"]

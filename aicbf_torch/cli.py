@@ -10,12 +10,14 @@ import signal
 import sys
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .exceptions import AicbfError, ConfigError
+from .modes import MODES, ROBUST_MODES
 from .outputs import Owner, check_output_file, output_path, prepare_output_dir
-from .scenarios import SCENARIOS, get_scenario, parse_value
-from .scenarios.config import MODES, ROBUST_MODES, ScenarioConfig
-from .scenarios.swarm import SwarmConfig
+
+if TYPE_CHECKING:
+    from .scenarios.config import ScenarioConfig
 
 
 def report_error(problem: BaseException | str) -> int:
@@ -36,6 +38,8 @@ def _default_out(scenario: str, mode: str | None = None) -> Path:
 
 
 def _parse_sets(items: list[str]) -> dict[str, object]:
+    from .scenarios import parse_value
+
     overrides = {}
     for item in items:
         key, sep, value = item.partition("=")
@@ -45,8 +49,38 @@ def _parse_sets(items: list[str]) -> dict[str, object]:
     return overrides
 
 
+def _settings_file(path: str) -> dict[str, object]:
+    """The ``[base]`` table of a settings file (the TOML ``aicbf config`` prints, or a sweep file's)."""
+    import tomllib
+
+    try:
+        doc = tomllib.loads(Path(path).read_bytes().decode("utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"--config {path}: {exc.strerror or exc}; check the path") from exc
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"--config {path} is not a TOML file ({exc}); write it as `aicbf config SCENARIO` prints "
+                          "it") from exc
+    base = doc.get("base")
+    if not isinstance(base, dict):
+        raise ConfigError(f"--config {path} has no [base] table of settings; start from `aicbf config SCENARIO > "
+                          f"{Path(path).name}`")
+    return dict(base)
+
+
 def _config(args: argparse.Namespace) -> ScenarioConfig:
-    overrides = _parse_sets(args.set or [])
+    from .scenarios import get_scenario
+
+    settings: dict[str, object] = {}
+    if getattr(args, "config", None) is not None:
+        settings = _settings_file(args.config)
+        named = settings.get("name")
+        if args.scenario is not None and named is not None and named != args.scenario:
+            raise ConfigError(f"--config {args.config} holds the settings of scenario {named!r}, not "
+                              f"{args.scenario!r}; drop the scenario argument or edit the file's name")
+        args.scenario = args.scenario or named
+    if args.scenario is None:
+        raise ConfigError("name a scenario (see `aicbf list`) or give --config FILE.toml with its name in [base]")
+    overrides = {**settings, **_parse_sets(args.set or [])}
     for flag in ("T", "dt", "seed", "mode", "batch", "record_every", "compile", "compile_backend", "device"):
         value = getattr(args, flag, None)
         if value is not None:
@@ -57,7 +91,10 @@ def _config(args: argparse.Namespace) -> ScenarioConfig:
 
 
 def _add_scenario(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", help="scenario name (see `aicbf list`)")
+    p.add_argument("scenario", nargs="?", help="scenario name (see `aicbf list`); optional with --config")
+    p.add_argument("--config", metavar="FILE.toml", help="the settings of a file's [base] table, e.g. one `aicbf "
+                   "config SCENARIO` printed and you edited (its name picks the scenario); --set and the flags "
+                   "below apply on top")
     p.add_argument("--T", type=float, help="duration [s]")
     p.add_argument("--dt", type=float, help="control step [s]")
     p.add_argument("--seed", type=int, help="seed of the random scenario families' geometry and the batch jitter")
@@ -93,7 +130,7 @@ def _add_device(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    from .scenarios import FAMILIES
+    from .scenarios import FAMILIES, SCENARIOS
 
     patterns = {name: FAMILIES.get(name).pattern() for name in FAMILIES}
     width = max(len(name) for name in [*SCENARIOS.names(), *patterns.values()])
@@ -182,6 +219,7 @@ def _check_flush(args: argparse.Namespace) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     from .experiment import run_experiment
     from .resources import check_resources
+    from .scenarios.swarm import SwarmConfig
 
     _check_flush(args)
     cfg = _config(args)
@@ -211,6 +249,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         _print_summary(result.summary)
     _print_compile(cfg)
+    if bank is not None and bank.loaded_from:
+        source = bank.loaded_from
+        print(f"observers warm-started from {source['path']} (trained on {source['trained_on'] or 'an unnamed run'}; "
+              "summary.json: observer_checkpoint)")
     print(f"wrote {out}/summary.json" + ("" if args.no_figures else ", figures") +
           ("" if args.no_tensorboard else f", TensorBoard events in {out}/tb"))
     return 0
@@ -219,6 +261,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     from .experiment import compare_modes
     from .resources import check_resources
+    from .scenarios.swarm import SwarmConfig
 
     _check_flush(args)
     cfg = _config(args)
@@ -383,6 +426,7 @@ def _montecarlo_preflight(args: argparse.Namespace, seeds: list[int], modes: lis
     """Refuse bad settings, a device or a batch that cannot run, and a --update file without markers, up front."""
     from .montecarlo.runner import MONTECARLO_DEFAULTS, RESERVED
     from .resources import check_resources
+    from .scenarios import get_scenario
     from .scenarios.families import require_family
 
     require_family(args.family)
@@ -529,7 +573,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "file (<!-- montecarlo:FAMILY:start --> ... end -->; with --sensors <!-- sensors:FAMILY:start -->)")
     mc.set_defaults(func=cmd_montecarlo)
 
-    from .bench import add_bench_command
+    from .bench_cli import add_bench_command
     from .checkpoints.cli import add_checkpoint_command
     from .sweeps import add_ablate_command
 

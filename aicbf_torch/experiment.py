@@ -37,39 +37,50 @@ def write_json(path: str | Path, data: object) -> Path:
 
 def summary_document(result: SimulationResult, timing_s: dict[str, float] | None = None) -> dict:
     """The ``summary.json`` content: scenario 0's summary, every scenario's under ``batch`` when B > 1, the
-    ``agent_index`` note (:data:`AGENT_INDEX_NOTE`) and, with ``timing_s``, the compute time of each stage [s]."""
+    ``agent_index`` note (:data:`AGENT_INDEX_NOTE`), ``observer_checkpoint`` (the checkpoint the observers were
+    warm-started from, the bank's ``loaded_from``, or ``null``) and, with ``timing_s``, the compute time
+    of each stage [s]."""
     doc = dict(result.summary)
     if len(result.summaries) > 1:
         doc["batch"] = result.summaries
     doc["agent_index"] = AGENT_INDEX_NOTE
+    loaded = getattr(getattr(result, "bank", None), "loaded_from", None)
+    doc["observer_checkpoint"] = dict(loaded) if loaded else None  # the checkpoint a warm start read
     if timing_s is not None:
         doc["timing_s"] = dict(timing_s)
     doc["config"] = result.config.to_dict()
     return doc
 
 
+def barrier_unit(barrier: str | None) -> str:
+    """The unit of a barrier's value: `` m`` for the position barriers (``position_hocbf``, ``cbf``: distances
+    less the safety radius), none for the paper's AI-CBF, whose norm mixes positions and velocities."""
+    return " m" if barrier in ("position_hocbf", "cbf") else ""
+
+
 def captions_from_summary(summary: dict) -> dict[str, str]:
-    """Captions that state what the figures really show, measured on the true states."""
+    """Captions that state what the figures really show, measured on the true states (lengths in metres)."""
     collided = summary["collisions"]
     safety = (
-        f"collisions on true states (distance < {summary['safety_radius']}): "
+        f"collisions on true states (distance < {summary['safety_radius']} m): "
         + (", ".join(f"UAV-{i + 1}" for i in collided) if collided else "none")
-        + f"; min true distance {summary['min_true_distance']:.3f}"
+        + f"; min true distance {summary['min_true_distance']:.3f} m"
     )
-    goal = f"goal error {summary['goal_error']:.3f} ({'reached' if summary['reached_goal'] else 'NOT reached'})"
+    goal = f"goal error {summary['goal_error']:.3f} m ({'reached' if summary['reached_goal'] else 'NOT reached'})"
     est = ", ".join(f"UAV-{i + 1} {e:.3f}" for i, e in enumerate(summary["final_est_error"]))
+    unit = barrier_unit(summary.get("barrier"))
     return {
         "fig4_snapshots": f"{summary['scenario']} [{summary['mode']}]: {goal}; {safety}",
         "fig5_trajectories": f"{goal}; {safety}",
-        "fig6a_estimates": f"final |z - zhat| per agent: {est}; margin bounds |z - zhat| in "
-        f"{100 * summary['margin_validity']:.1f}% of steps",
-        "fig7_weights": "final |W_i|: " + ", ".join(f"UAV-{i + 1} {w:.2f}"
-                                                   for i, w in enumerate(summary["final_weight_norm"])),
+        "fig6a_estimates": f"final |z - zhat| per agent (norm over positions [m] and velocities [m/s]): {est}; "
+        f"margin bounds |z - zhat| in {100 * summary['margin_validity']:.1f}% of steps",
+        "fig7_weights": "final |W_i| (the norm of the adapted weights): " + ", ".join(
+            f"UAV-{i + 1} {w:.2f}" for i, w in enumerate(summary["final_weight_norm"])),
         "fig8_tracking": goal,
-        "fig9_barriers": f"min h (controller, estimates) {summary['min_est_h']:.3f}; "
-        f"min h on true states (no margin) {summary['min_true_h']:.3f}",
-        "fig10_delta": f"max delta {summary['max_delta']:.3g}; relaxed CBF steps {summary['cbf_relaxed_steps']}, "
-        f"QP failures {summary['qp_failures']}",
+        "fig9_barriers": f"min h (controller, estimates) {summary['min_est_h']:.3f}{unit}; "
+        f"min h on true states (no margin) {summary['min_true_h']:.3f}{unit}",
+        "fig10_delta": f"max delta {summary['max_delta']:.3g} (in the CLF row's units, those of dV/dt); relaxed CBF "
+        f"steps {summary['cbf_relaxed_steps']}, QP failures {summary['qp_failures']}",
         "fig_distances": safety,
     }
 

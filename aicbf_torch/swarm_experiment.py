@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 from .experiment import write_json
@@ -15,20 +18,31 @@ SUMMARY_KEYS = ("scenario", "mode", "n_agents", "pair_collisions", "collision_na
 """The summary keys ``aicbf run`` prints for a swarm."""
 
 
-def swarm_summary_document(result: SwarmResult) -> dict:
-    """The ``summary.json`` content: scenario 0's summary, every scenario's under ``batch`` when B > 1."""
+def swarm_summary_document(result: SwarmResult, timing_s: dict[str, float] | None = None) -> dict:
+    """The ``summary.json`` content: scenario 0's summary, every scenario's under ``batch`` when B > 1 and, with
+    ``timing_s``, the compute time of each stage [s]."""
     doc = dict(result.summary)
     if len(result.summaries) > 1:
         doc["batch"] = result.summaries
+    if timing_s is not None:
+        doc["timing_s"] = dict(timing_s)
     doc["config"] = result.config.to_dict()
     return doc
 
 
 def run_swarm_experiment(config: SwarmConfig, out_dir: str | Path | None = None, *, figures: bool = True,
-                         tensorboard: bool = True, animate: bool = False, progress: bool = False) -> SwarmResult:
+                         tensorboard: bool = True, animate: bool = False, progress: bool = False,
+                         report: Callable[[str], None] | None = None) -> SwarmResult:
     """Run a swarm; with ``out_dir`` write ``summary.json``, ``swarm_snapshots.png``, ``swarm.gif`` (``animate``)
-    and ``tb/`` scalars there."""
+    and ``tb/`` scalars there. ``report`` receives one line per stage (simulate, figures, animation, events) with
+    its compute time, which ``summary.json`` keeps under ``timing_s`` [s]."""
+    say = report or (lambda line: None)
+    say(f"simulating {config.name} [{config.mode}]: {len(config.swarm.starts)} controlled UAVs, {config.T:g} s of "
+        f"simulated time, {config.steps} steps")
+    started = time.perf_counter()
     result = simulate_swarm(config, record_estimates=animate, progress=progress)
+    timing = {"simulate": time.perf_counter() - started}
+    say(f"simulated in {timing['simulate']:.2f} s")
     if out_dir is None:
         return result
     out = Path(out_dir)
@@ -37,14 +51,23 @@ def run_swarm_experiment(config: SwarmConfig, out_dir: str | Path | None = None,
         from .logging.swarm_figures import save_swarm_animation, save_swarm_snapshots
 
         if figures:
+            started = time.perf_counter()
             save_swarm_snapshots(result.record, out / "swarm_snapshots.png")
+            timing["figures"] = time.perf_counter() - started
+            say(f"figures: swarm_snapshots.png in {timing['figures']:.2f} s")
         if animate:
+            started = time.perf_counter()
             save_swarm_animation(result.record, out / "swarm.gif")
+            timing["animation"] = time.perf_counter() - started
+            say(f"animation: swarm.gif in {timing['animation']:.2f} s")
     if tensorboard:
         from .logging.swarm_figures import write_swarm_tensorboard
 
+        started = time.perf_counter()
         write_swarm_tensorboard(result.record, out / "tb")
-    write_json(out / "summary.json", swarm_summary_document(result))
+        timing["events"] = time.perf_counter() - started
+        say(f"events: TensorBoard scalars in {timing['events']:.2f} s")
+    write_json(out / "summary.json", swarm_summary_document(result, timing))
     return result
 
 
@@ -63,8 +86,9 @@ def cmd_run_swarm(args, cfg: SwarmConfig) -> int:
     default = Path("runs") / args.scenario.replace("/", "_") / cfg.mode
     out = prepare_output_dir(default if args.out is None else args.out, overwrite=args.overwrite)
     animate = bool(getattr(args, "animate", False))
+    report = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     result = run_swarm_experiment(cfg, out, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
-                                  animate=animate, progress=not args.quiet)
+                                  animate=animate, progress=not args.quiet, report=report)
     print_swarm_summary(result.summary)
     wrote = ["summary.json"] + ([] if args.no_figures else ["swarm_snapshots.png"]) + (["swarm.gif"] if animate else [])
     events = "" if args.no_tensorboard else f", TensorBoard events in {out}/tb"

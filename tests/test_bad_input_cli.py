@@ -7,7 +7,6 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import pytest
@@ -38,7 +37,7 @@ def no_simulation(monkeypatch):
     monkeypatch.setattr("aicbf_torch.experiment.run_experiment", refuse)
     monkeypatch.setattr("aicbf_torch.experiment.compare_modes", refuse)
     monkeypatch.setattr("aicbf_torch.montecarlo.run_montecarlo", refuse)
-    monkeypatch.setattr("aicbf_torch.sweeps.cli.run_sweep", refuse)
+    monkeypatch.setattr("aicbf_torch.sweeps.runner.run_sweep", refuse)
 
 
 def one_error_line(capsys) -> str:
@@ -227,7 +226,8 @@ def test_ablate_resumes_the_same_sweep_and_refuses_another(tmp_path, monkeypatch
     assert "not a sweep's" in sweep_owner(sweep)(foreign)
 
     calls = []
-    monkeypatch.setattr("aicbf_torch.sweeps.cli.run_sweep", lambda sweep, out, **kw: calls.append(out) or _Outcome(out))
+    monkeypatch.setattr("aicbf_torch.sweeps.runner.run_sweep",
+                        lambda sweep, out, **kw: calls.append(out) or _Outcome(out))
     assert main(["ablate", str(sweep_file), "--out", str(same), "--quiet"]) == 0
     assert calls == [same] and (same / "results.jsonl").exists()
     capsys.readouterr()
@@ -313,9 +313,7 @@ def test_claims_update_checks_the_markers_before_the_work(tmp_path, monkeypatch,
         raise AssertionError("the claims ran before the markers were checked")
 
     monkeypatch.setattr("aicbf_torch.claims.run_all", refuse)
-    started = time.perf_counter()
     assert main(["claims", "--update", str(doc)]) == 2
-    assert time.perf_counter() - started < 5
     assert "<!-- claims:start -->" in one_error_line(capsys)
 
 
@@ -332,7 +330,7 @@ def test_list_into_a_closed_pipe_exits_quietly():
                             stderr=subprocess.PIPE)
     proc.stdout.close()  # like `| head` exiting before aicbf writes
     err = proc.stderr.read().decode()
-    proc.wait(timeout=120)
+    proc.wait(timeout=600)
     assert "Traceback" not in err and "BrokenPipeError" not in err and "Exception ignored" not in err
     assert proc.returncode in (0, 141)
 

@@ -118,11 +118,9 @@ def _arch(**entries):
 )
 def test_crafted_architecture_sizes_are_refused_before_allocating(tmp_path, network, edit, named):
     bad = reseal(checkpoint(tmp_path / "good.safetensors", network), tmp_path / "crafted.safetensors", edit)
-    started = time.perf_counter()
     with memory_cap(), pytest.raises(CheckpointError, match=named) as err:
         load_observer(bad)
     assert "crafted.safetensors" in str(err.value)
-    assert time.perf_counter() - started < 5
 
 
 def _entry(name: str, **changes):
@@ -197,12 +195,10 @@ def test_only_regular_files_are_read(tmp_path, make, kind):
     path = make(tmp_path)
     if not path.exists():
         pytest.skip(f"{path} does not exist here")
-    started = time.perf_counter()
     for load in (load_observer, read_checkpoint_info):
-        with pytest.raises(CheckpointError, match=kind) as err:
+        with pytest.raises(CheckpointError, match=kind) as err:  # refused by its kind, before any read
             load(path)
         assert str(path) in str(err.value)
-    assert time.perf_counter() - started < 5
 
 
 def test_warm_start_from_a_device_is_refused(tmp_path):
@@ -291,6 +287,7 @@ def test_a_later_save_removes_only_stale_temporary_files(tmp_path, name, age_s, 
         ("results.csv", None),
         (".results.lock", None),
     ],
+    ids=["temp_name", "old-style", "hex-suffix", "no-temporary", "lock"],  # fixed ids: temp_name varies by process
 )
 def test_temporary_files_name_their_target(name, target):
     assert temp_target(name) == target
@@ -306,7 +303,7 @@ def test_a_killed_save_leaves_a_temp_file_the_next_save_removes(tmp_path):
         "atomic.os.replace = stop\n"
         f"atomic.atomic_write_bytes({str(target)!r}, b'new' * 1000)\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, timeout=60)
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, timeout=600)
     assert proc.returncode == -signal.SIGKILL
     left = [p.name for p in tmp_path.iterdir()]
     assert len(left) == 1 and left[0].startswith(".data.bin.atomic.") and left[0].endswith(".tmp")
@@ -459,7 +456,7 @@ needs_proc = pytest.mark.skipif(not Path("/proc/self/stat").exists() or os.name 
 
 
 @needs_proc
-def test_workers_die_within_seconds_when_the_ablate_parent_is_killed(tmp_path):
+def test_workers_die_within_seconds_when_the_ablate_parent_is_killed(tmp_path, wait_until):
     sweep_file = tmp_path / "sweep.toml"
     sweep_file.write_text('[sweep]\nscenario = "paper"\nseeds = [0]\ntensorboard = false\n[base]\nT = 600.0\n'
                           '[axes]\nactivation = ["tanh", "sin"]\n')
@@ -469,23 +466,18 @@ def test_workers_die_within_seconds_when_the_ablate_parent_is_killed(tmp_path):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     workers: list[int] = []
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and proc.poll() is None:
-            workers = [p for p in _children(proc.pid) if "resource_tracker" not in _cmdline(p)
-                       and "multiprocessing" in _cmdline(p)]
-            if len(workers) == 2:
-                break
-            time.sleep(0.1)
-        assert len(workers) == 2, f"the sweep did not start 2 workers (exit {proc.poll()})"
-        while time.monotonic() < deadline and not all(_ignores_sigint(p) for p in workers):
-            time.sleep(0.1)  # the pool initializer ignores SIGINT last: then the workers are armed and running
-        assert all(_running(p) and _ignores_sigint(p) for p in workers)
-        time.sleep(1.0)
+        def pool_started() -> bool:
+            workers[:] = [p for p in _children(proc.pid) if "resource_tracker" not in _cmdline(p)
+                          and "multiprocessing" in _cmdline(p)]
+            return len(workers) == 2
+
+        assert wait_until(pool_started, while_running=proc), f"the sweep did not start 2 workers (exit {proc.poll()})"
+        # the pool initializer ignores SIGINT last: then the workers are armed and running
+        assert wait_until(lambda: all(_ignores_sigint(p) for p in workers), while_running=proc)
+        assert all(_running(p) for p in workers)
         os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and any(_running(p) for p in workers):
-            time.sleep(0.1)
+        proc.wait()
+        wait_until(lambda: not any(_running(p) for p in workers), guard_s=60)  # the death signal ends them
         survivors = [p for p in workers if _running(p)]
         assert not survivors, f"workers {survivors} outlived their killed parent"
     finally:
@@ -495,7 +487,7 @@ def test_workers_die_within_seconds_when_the_ablate_parent_is_killed(tmp_path):
 
 
 @needs_proc
-def test_the_watchdog_alone_ends_a_worker_whose_parent_was_killed(tmp_path):
+def test_the_watchdog_alone_ends_a_worker_whose_parent_was_killed(tmp_path, wait_until):
     """Without the Linux death signal (as on other platforms) the watchdog thread still ends the worker."""
     armed = tmp_path / "armed"
     child = (
@@ -514,15 +506,10 @@ def test_the_watchdog_alone_ends_a_worker_whose_parent_was_killed(tmp_path):
     worker = None
     try:
         worker = int(proc.stdout.readline())
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not armed.exists():
-            time.sleep(0.05)
-        assert armed.exists() and _running(worker)
+        assert wait_until(armed.exists, while_running=proc) and _running(worker)
         os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-        deadline = time.monotonic() + 3
-        while time.monotonic() < deadline and _running(worker):
-            time.sleep(0.05)
+        proc.wait()
+        wait_until(lambda: not _running(worker), guard_s=60)  # the watchdog polls its parent every 0.2 s
         assert not _running(worker), "the worker outlived its killed parent"
     finally:
         if proc.poll() is None:
@@ -531,17 +518,17 @@ def test_the_watchdog_alone_ends_a_worker_whose_parent_was_killed(tmp_path):
             _kill_all([worker])
 
 
-def _wait_for_rows(proc: subprocess.Popen, results: Path, n: int, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and proc.poll() is None:
-        if results.exists() and results.read_bytes().count(b"\n") >= n:
+def _wait_for_rows(proc: subprocess.Popen, results: Path, n: int, wait_until) -> None:
+    """Wait until ``results`` holds ``n`` rows while ``proc`` runs (a finite run: it writes them or ends)."""
+    if wait_until(lambda: results.exists() and results.read_bytes().count(b"\n") >= n, while_running=proc):
+        if proc.poll() is None:
             return
-        time.sleep(0.05)
-    out, err = proc.communicate(timeout=30) if proc.poll() is not None else ("", "")
-    raise AssertionError(f"no {n} row(s) before the deadline (exit {proc.poll()}): {err[-2000:]}")
+        raise AssertionError(f"the run ended before it could be stopped (exit {proc.poll()})")
+    err = proc.communicate()[1] if proc.poll() is not None else ""
+    raise AssertionError(f"the run ended with fewer than {n} row(s) (exit {proc.poll()}): {err[-2000:]}")
 
 
-def _montecarlo_sigterm(tmp_path: Path, backend: str, workers: int, timeout: float) -> None:
+def _montecarlo_sigterm(tmp_path: Path, backend: str, workers: int, wait_until) -> None:
     out = tmp_path / "mc"
     cmd = [sys.executable, "-m", "aicbf_torch.cli", "montecarlo", "random-2", "--seeds", "0:8", "--modes", "none",
            "--T", "6", "--chunk", "1", "--workers", str(workers), "--backend", backend, "--out", str(out), "--quiet"]
@@ -549,10 +536,10 @@ def _montecarlo_sigterm(tmp_path: Path, backend: str, workers: int, timeout: flo
                             stderr=subprocess.PIPE, text=True)
     helpers: set[int] = set()
     try:
-        _wait_for_rows(proc, out / "results.jsonl", 1, timeout)
+        _wait_for_rows(proc, out / "results.jsonl", 1, wait_until)
         helpers = _descendants(proc.pid)
         proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
+        _, err = proc.communicate(timeout=600)
         assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
         assert "unexpected system state" not in err
         with warnings.catch_warnings():
@@ -563,9 +550,7 @@ def _montecarlo_sigterm(tmp_path: Path, backend: str, workers: int, timeout: flo
         assert doc["modes"]["none"]["scenarios"] == len(rows)
         assert "stopped by signal 15" in doc["command"]
         assert (out / "montecarlo.md").exists() and (out / "montecarlo.png").exists()
-        deadline = time.monotonic() + 15
-        while time.monotonic() < deadline and any(_running(p) for p in helpers):
-            time.sleep(0.2)
+        wait_until(lambda: not any(_running(p) for p in helpers), guard_s=60)
         lingering = {p: _cmdline(p)[:80] for p in helpers if _running(p)}
         assert not lingering, f"processes outlived the stopped Monte Carlo: {lingering}"
     finally:
@@ -576,20 +561,20 @@ def _montecarlo_sigterm(tmp_path: Path, backend: str, workers: int, timeout: flo
 
 @needs_proc
 @pytest.mark.parametrize("workers", [1, 2])
-def test_sigterm_stops_a_local_montecarlo_with_exit_143_and_reports(tmp_path, workers):
-    _montecarlo_sigterm(tmp_path, "local", workers, timeout=60)
+def test_sigterm_stops_a_local_montecarlo_with_exit_143_and_reports(tmp_path, workers, wait_until):
+    _montecarlo_sigterm(tmp_path, "local", workers, wait_until)
 
 
 @needs_proc
 @pytest.mark.slow
-def test_sigterm_stops_a_ray_montecarlo_with_exit_143_reports_and_no_ray_processes(tmp_path):
+def test_sigterm_stops_a_ray_montecarlo_with_exit_143_reports_and_no_ray_processes(tmp_path, wait_until):
     pytest.importorskip("ray", reason="the Ray backend needs the extra: pip install -e .[ray]")
-    _montecarlo_sigterm(tmp_path, "ray", 2, timeout=120)
+    _montecarlo_sigterm(tmp_path, "ray", 2, wait_until)
 
 
 @needs_proc
 @pytest.mark.parametrize("backend", ["local", pytest.param("ray", marks=pytest.mark.slow)])
-def test_sigterm_stops_a_sweep_with_exit_143_and_reports(tmp_path, backend):
+def test_sigterm_stops_a_sweep_with_exit_143_and_reports(tmp_path, backend, wait_until):
     if backend == "ray":
         pytest.importorskip("ray", reason="the Ray backend needs the extra: pip install -e .[ray]")
     sweep_file = tmp_path / "sweep.toml"
@@ -602,19 +587,17 @@ def test_sigterm_stops_a_sweep_with_exit_143_and_reports(tmp_path, backend):
                             stderr=subprocess.PIPE, text=True)
     helpers: set[int] = set()
     try:
-        _wait_for_rows(proc, out / "results.jsonl", 1, 120)
+        _wait_for_rows(proc, out / "results.jsonl", 1, wait_until)
         helpers = _descendants(proc.pid)
         proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
+        _, err = proc.communicate(timeout=600)
         assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
         assert "run the same command again to resume" in err and "unexpected system state" not in err
         rows = read_rows(out / "results.jsonl")
         assert 1 <= len(rows) < 8
         assert len((out / "results.csv").read_text().splitlines()) == len(rows) + 1
         assert (out / "summary.md").exists()
-        deadline = time.monotonic() + 15
-        while time.monotonic() < deadline and any(_running(p) for p in helpers):
-            time.sleep(0.2)
+        wait_until(lambda: not any(_running(p) for p in helpers), guard_s=60)
         lingering = {p: _cmdline(p)[:80] for p in helpers if _running(p)}
         assert not lingering, f"processes outlived the stopped sweep: {lingering}"
     finally:

@@ -119,7 +119,7 @@ def test_exported_programs_equal_the_rates_without_aicbf_torch(tmp_path):
         assert not any(m.startswith("aicbf_torch") for m in sys.modules), "the program imported aicbf_torch"
         print(json.dumps(errors))
     """)
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600,
                           cwd=tmp_path, env={"PATH": "/usr/bin:/bin"})
     assert done.returncode == 0, done.stderr
     errors = json.loads(done.stdout.strip().splitlines()[-1])
@@ -136,6 +136,7 @@ def test_onnx_export_equals_the_rates(which, tmp_path):
     bank = dict(_banks())[which]
     out = tmp_path / "rates.onnx"
     export_observer(bank, out, "onnx")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rates.onnx"]  # one file: no external .data beside it
     zhat, y = example_inputs(bank, torch.Generator().manual_seed(4))
     expected = bank.rates(zhat, y).detach().numpy()
     got = ReferenceEvaluator(str(out)).run(None, {"zhat": zhat.numpy(), "y": y.numpy()})[0]

@@ -448,3 +448,20 @@ def test_shipped_checkpoints_load_and_fit_their_scenario(scenario):
     assert isinstance(bank.approximator, (LinearInW, EnsembleMLP))
     assert float(bank.weight_norms().min()) > 0
     assert path.name in (ROOT / "checkpoints" / "README.md").read_text()
+
+
+def test_a_warm_started_run_records_its_checkpoint(tmp_path, capsys):
+    from aicbf_torch.cli import main
+
+    out = tmp_path / "run"
+    assert main(["run", "paper/full-output", "--T", "0.05", "--observer-checkpoint", "paper-full-output", "--out",
+                 str(out), "--no-figures", "--no-tensorboard", "--quiet"]) == 0
+    shipped = read_checkpoint_info("paper-full-output")
+    recorded = json.loads((out / "summary.json").read_text())["observer_checkpoint"]
+    assert recorded["path"] == shipped.path and recorded["trained_on"] == shipped.provenance["scenario"]
+    assert re.fullmatch(r"[0-9a-f]{64}", recorded["weights_sha256"])
+    assert f"warm-started from {shipped.path}" in capsys.readouterr().out
+    cold = tmp_path / "cold"
+    assert main(["run", "paper/full-output", "--T", "0.05", "--out", str(cold), "--no-figures", "--no-tensorboard",
+                 "--quiet"]) == 0
+    assert json.loads((cold / "summary.json").read_text())["observer_checkpoint"] is None

@@ -55,10 +55,55 @@ def test_printed_toml_parses_documents_every_key_and_round_trips(name: str) -> N
 def test_field_docs_reads_joined_and_continued_entries() -> None:
     from aicbf_torch.control.config import ControllerConfig
 
+    @dataclasses.dataclass
+    class Joined:
+        """Settings.
+
+        Attributes:
+            low, high: the two ends of a range.
+        """
+
+        low: float = 0.0
+        high: float = 1.0
+
+    docs = field_docs(Joined)
+    assert docs["low"] == docs["high"] == "the two ends of a range."
     docs = field_docs(ControllerConfig)
-    assert docs["class_k"] == docs["class_k_gain"] and "class-K" in docs["class_k"]
+    assert "class-K" in docs["class_k"] and "gain" in docs["class_k_gain"]
     assert "implausible_input_steps" in docs["u_plausible"]  # a continuation line is kept
     assert docs["p"].startswith("weight of `delta^2`")
+
+
+@pytest.mark.parametrize("name", ["paper", "random", "swarm-circle-4"])
+def test_every_printed_key_has_a_doc_line_of_its_own(name: str) -> None:
+    lines = config_toml(get_scenario(name)).splitlines()
+    docs: dict[str, list[str]] = {}
+    for i, line in enumerate(lines):
+        if (" = " in line and not line.startswith("# ")) or (line.startswith('# "') and line.endswith("# unset")):
+            docs.setdefault(lines[i - 1], []).append(_key_of(line))
+    shared = {doc: keys for doc, keys in docs.items() if len(keys) > 1}
+    assert not shared, shared
+
+
+def test_run_reads_the_settings_aicbf_config_printed(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["config", "random", "--T", "0.2", "--set", "law.alpha=2"]) == 0
+    settings = tmp_path / "mine.toml"
+    settings.write_text(capsys.readouterr().out)
+    out = tmp_path / "run"
+    assert main(["run", "--config", str(settings), "--set", "dt=0.02", "--out", str(out), "--no-figures",
+                 "--no-tensorboard", "--quiet"]) == 0
+    import json
+
+    ran = json.loads((out / "summary.json").read_text())["config"]
+    assert ran == get_scenario("random", T=0.2, dt=0.02, **{"law.alpha": 2.0}).to_dict()
+    capsys.readouterr()
+    assert main(["run", "paper", "--config", str(settings), "--out", str(tmp_path / "other")]) == 2
+    assert "holds the settings of scenario 'random-4'" in capsys.readouterr().err
+    (tmp_path / "bad.toml").write_text("T = [")
+    assert main(["run", "--config", str(tmp_path / "bad.toml"), "--out", str(tmp_path / "bad")]) == 2
+    assert "is not a TOML file" in capsys.readouterr().err
+    assert main(["run", "--out", str(tmp_path / "none")]) == 2
+    assert "name a scenario" in capsys.readouterr().err
 
 
 def test_cli_config_prints_overrides_and_refuses_unknown_keys(capsys: pytest.CaptureFixture[str]) -> None:

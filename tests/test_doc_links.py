@@ -48,3 +48,33 @@ def test_method_page_states_the_default_barrier() -> None:
     barriers = {SCENARIOS.get(name)().controller.barrier for name in SCENARIOS.names()}
     assert barriers == {"position_hocbf"}, "docs/method.md says every shipped scenario runs position_hocbf"
     assert "position_hocbf" in text and "position_hocbf" in (ROOT / "README.md").read_text()[:3000]
+
+
+def test_the_shipped_claims_json_is_the_table_of_the_reproduction_page():
+    """``docs/claims.json`` and the table of ``docs/reproduction.md`` come from one
+    ``aicbf claims --update docs/reproduction.md --json docs/claims.json``."""
+    import json
+    from pathlib import Path
+
+    from aicbf_torch.claims import END, START, markdown_table
+
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    text = (docs / "reproduction.md").read_text()
+    table = text[text.index(START) + len(START):text.index(END)].strip()
+    def rows(markdown: str) -> list[tuple]:  # each row with its measured values as a set (the JSON sorts keys)
+        cells = [line.split(" | ") for line in markdown.strip().splitlines()[2:]]
+        return [(*c[:3], frozenset(c[3].split("; ")), c[4]) for c in cells]
+
+    assert rows(markdown_table(json.loads((docs / "claims.json").read_text()))) == rows(table)
+
+
+def test_the_docs_render_their_formulas_without_a_network():
+    """Every script the docs load ships with them (MathJax included): nothing is fetched from a CDN."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    config = (root / "mkdocs.yml").read_text()
+    scripts = config.split("extra_javascript:", 1)[1].split("\n")
+    entries = [line.strip()[2:] for line in scripts[1:] if line.startswith("  - ")]
+    assert entries and not [e for e in entries if "://" in e], entries
+    assert all((root / "docs" / e).is_file() for e in entries), entries

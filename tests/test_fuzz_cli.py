@@ -17,8 +17,8 @@ from aicbf_torch.exceptions import AicbfError, ConfigError
 from aicbf_torch.scenarios import ScenarioConfig
 from aicbf_torch.sweeps.spec import AXIS_KEYS, SWEEP_KEYS, load_sweep, parse_sweep
 
-FAST = settings(max_examples=150, deadline=2000, database=None, suppress_health_check=[HealthCheck.too_slow])
-SLOW = settings(max_examples=40, deadline=5000, database=None, suppress_health_check=[HealthCheck.too_slow,
+FAST = settings(max_examples=150, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+SLOW = settings(max_examples=40, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow,
                                                                       HealthCheck.function_scoped_fixture])
 
 

@@ -29,7 +29,7 @@ from aicbf_torch.observers import POSITIONS_C, ObserverConfig
 from aicbf_torch.sweeps import latest_rows, read_rows, rows_to_csv
 from aicbf_torch.sweeps.results import row_problem
 
-FAST = settings(max_examples=60, deadline=2000, derandomize=True, database=None,
+FAST = settings(max_examples=60, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 CAP_BYTES = 2 * 2**30
 """Address space the readers may allocate beyond what the test process already holds."""

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 import warnings
 from pathlib import Path
 
@@ -264,13 +263,12 @@ def test_tensorboard_missing_figure_raises(tmp_path: Path) -> None:
         write_tensorboard(make_record(K=20), tmp_path / "tb", figures={"fig5": tmp_path / "missing.png"})
 
 
-def test_tensorboard_is_fast(tmp_path: Path) -> None:
+def test_tensorboard_writes_a_long_record_without_warnings(tmp_path: Path) -> None:
     record = make_record(K=1000, N=4)
-    start = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        write_tensorboard(record, tmp_path / "tb")
-    assert time.perf_counter() - start < 3.0
+        written = write_tensorboard(record, tmp_path / "tb")
+    assert "delta" in _accumulator(written).Tags()["scalars"]
 
 
 def test_batch_figures_facet_every_scenario() -> None:

@@ -90,7 +90,8 @@ def test_notebook_executes_with_small_parameters(name: str, kernel_name: str, tm
     started = time.perf_counter()
     book = papermill.execute_notebook(
         str(NOTEBOOKS / f"{name}.ipynb"), str(tmp_path / f"{name}.ipynb"),
-        parameters={**SMALL[name], "OUT": str(out)}, kernel_name=kernel_name, cwd=str(NOTEBOOKS),
+        parameters={**SMALL[name], "OUT": str(out)}, kernel_name=kernel_name,
+        cwd=str(tmp_path),  # any folder: the notebooks name the shipped files they read
         progress_bar=False, execution_timeout=300,
     )
     elapsed = time.perf_counter() - started

@@ -101,7 +101,7 @@ def test_linear_agent_without_learning_matches_expm(rng):
     cfg = ObserverConfig(A=A.tolist(), C=C.tolist(), poles=poles.tolist())
     z0 = torch.as_tensor(rng.normal(size=(2, 3, 4)))
     zhat0 = torch.as_tensor(rng.normal(size=(2, 3, 4)))
-    with pytest.warns(UserWarning, match="no full column rank"):
+    with pytest.warns(UserWarning, match="has rank 2 < 4"):
         bank = cfg.build(2, 3, zhat0=zhat0)
     traj = run_observers(LinearExternal(A), bank, z0, T=3.0, dt=DT)
     Ac = (bank.A - bank.H @ bank.C).numpy()
@@ -130,7 +130,7 @@ def test_full_state_learning_cuts_error_below_ten_percent():
 
 
 def test_positions_only_leaves_velocity_rows_unadapted():
-    with pytest.warns(UserWarning, match="no full column rank"):
+    with pytest.warns(UserWarning, match="has rank 2 < 4"):
         bank, traj = paper_uav_run(POSITIONS_C, True)
     W = bank.approximator.W
     assert torch.count_nonzero(W[..., 2:]) == 0  # velocity rows of W^T phi

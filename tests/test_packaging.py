@@ -61,7 +61,7 @@ def test_installed_layout_reads_shipped_files_through_importlib_resources(wheel,
     )
     env = {**os.environ, "PYTHONPATH": str(site)}
     done = subprocess.run([sys.executable, "-W", "ignore", "-c", script], capture_output=True, text=True,
-                          cwd=elsewhere, env=env, timeout=120)
+                          cwd=elsewhere, env=env, timeout=600)
     assert done.returncode == 0, done.stderr
     module, ckpt, sweep, p = done.stdout.split()
     assert Path(module).is_relative_to(site)

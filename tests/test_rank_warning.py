@@ -11,7 +11,7 @@ from aicbf_torch.observers import design
 from aicbf_torch.scenarios import get_scenario
 from aicbf_torch.sim.closed_loop import simulate
 
-RANK_NOTE = "no full column rank"
+RANK_NOTE = "the method's limit, not a mistake"
 
 
 @pytest.fixture
@@ -44,7 +44,8 @@ def test_each_shape_and_rank_warns_once(fresh_process: None):
             with warnings.catch_warnings():
                 pass
     notes = rank_notes(caught)
-    assert [note.split(" has")[0] for note in notes] == ["C of shape (2, 4)", "C of shape (3, 4)", "C of shape (2, 4)"]
+    shapes = [note.split(" has rank")[0] for note in notes]
+    assert shapes == ["C of shape (2, 4)", "C of shape (3, 4)", "C of shape (2, 4)"]
 
 
 def test_an_always_filter_sees_every_run_and_an_ignored_one_is_not_counted(fresh_process: None):

@@ -27,5 +27,7 @@ def test_readme_python_example_runs(tmp_path, monkeypatch, capsys):
 def test_readme_commands_exist():
     text = README.read_text()
     assert "bash scripts/setup.sh && aicbf run paper/full-output --out runs/paper" in text
-    assert "bash scripts/setup.sh --dev && python3 -m pytest" in text
+    full = 'bash scripts/setup.sh --dev && python3 -m pytest -m "slow or not slow" -n 2'
+    assert full in text
+    assert full in (README.parent / ".ci" / "run").read_text(), "CI runs the README's test command"
     assert (README.parent / "scripts" / "setup.sh").exists()

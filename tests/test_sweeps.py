@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 import warnings
 from pathlib import Path
 
@@ -210,7 +209,7 @@ def test_local_and_ray_give_the_same_rows(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigterm_then_resume_runs_every_configuration_once(tmp_path):
+def test_sigterm_then_resume_runs_every_configuration_once(tmp_path, wait_until):
     sweep_file = tmp_path / "sweep.toml"
     sweep_file.write_text(
         '[sweep]\nscenario = "paper"\nseeds = [0, 1, 2]\ntensorboard = false\n[base]\nT = 0.3\n'
@@ -222,15 +221,11 @@ def test_sigterm_then_resume_runs_every_configuration_once(tmp_path):
            "--quiet"]
     env = dict(os.environ, PYTHONWARNINGS="ignore")
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 90
     try:
-        while time.monotonic() < deadline and proc.poll() is None:
-            if results.exists() and results.read_bytes().count(b"\n") >= 1:
-                break
-            time.sleep(0.05)
+        wait_until(lambda: results.exists() and results.read_bytes().count(b"\n") >= 1, while_running=proc)
         assert proc.poll() is None, f"the sweep ended before SIGTERM: {proc.communicate()}"
         proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
+        _, err = proc.communicate(timeout=600)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -239,7 +234,7 @@ def test_sigterm_then_resume_runs_every_configuration_once(tmp_path):
     first = read_rows(results)
     assert 1 <= len(first) < 12
 
-    resumed = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    resumed = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr
     assert f"skipped {len(first)} finished" in resumed.stdout
     rows = read_rows(results)

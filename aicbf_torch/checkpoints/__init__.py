@@ -9,21 +9,54 @@ See :mod:`aicbf_torch.checkpoints.format` for the file layout and ``checkpoints/
 shipped files.
 """
 
-from .describe import describe_checkpoint, format_description
-from .export import export_observer
-from .format import FORMAT_NAME, FORMAT_VERSION, SUPPORTED_VERSIONS, atomic_write, read_container, tensor_sha256
-from .observer import (
-    CheckpointInfo,
-    architecture_mismatches,
-    default_provenance,
-    git_commit,
-    law_to_dict,
-    load_into,
-    load_observer,
-    read_checkpoint,
-    read_checkpoint_info,
-    save_observer,
-)
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from .._lazy import lazy_exports
+
+_LAZY: dict[str, str] = {
+    "describe_checkpoint": ".describe",
+    "format_description": ".describe",
+    "export_observer": ".export",
+    "FORMAT_NAME": ".format",
+    "FORMAT_VERSION": ".format",
+    "SUPPORTED_VERSIONS": ".format",
+    "atomic_write": ".format",
+    "read_container": ".format",
+    "tensor_sha256": ".format",
+    "CheckpointInfo": ".observer",
+    "architecture_mismatches": ".observer",
+    "default_provenance": ".observer",
+    "git_commit": ".observer",
+    "law_to_dict": ".observer",
+    "load_into": ".observer",
+    "load_observer": ".observer",
+    "read_checkpoint": ".observer",
+    "read_checkpoint_info": ".observer",
+    "save_observer": ".observer",
+}
+"""Each public name and the submodule it comes from (imported on first use, so that a light submodule
+such as the command line's parser builder imports no torch)."""
+
+if TYPE_CHECKING:
+    from .describe import describe_checkpoint, format_description
+    from .export import export_observer
+    from .format import FORMAT_NAME, FORMAT_VERSION, SUPPORTED_VERSIONS, atomic_write, read_container, tensor_sha256
+    from .observer import (
+        CheckpointInfo,
+        architecture_mismatches,
+        default_provenance,
+        git_commit,
+        law_to_dict,
+        load_into,
+        load_observer,
+        read_checkpoint,
+        read_checkpoint_info,
+        save_observer,
+    )
+
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 __all__ = [
     "FORMAT_NAME",

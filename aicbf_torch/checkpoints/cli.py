@@ -61,7 +61,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def add_checkpoint_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``checkpoint`` (``inspect``, ``export``) to ``subparsers``; returns its parser."""
-    from .export import FORMATS
+    from .export_formats import FORMATS
 
     p = subparsers.add_parser("checkpoint", help="inspect an observer checkpoint, or export its observer",
                               description=USAGE, formatter_class=argparse.RawDescriptionHelpFormatter)

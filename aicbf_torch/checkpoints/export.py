@@ -30,11 +30,7 @@ from torch import nn
 
 from ..exceptions import ConfigError
 from ..observers.bank import ObserverBank
-
-FORMATS = ("torch-export", "onnx")
-"""The export formats: a ``torch.export`` program (``.pt2``) and ONNX (``.onnx``)."""
-SUFFIXES = {"torch-export": ".pt2", "onnx": ".onnx"}
-"""The conventional file suffix of each format."""
+from .export_formats import FORMATS, SUFFIXES
 
 
 @dataclass(frozen=True)
@@ -92,7 +88,8 @@ def export_observer(
     """Export the rates of an observer bank (or of the checkpoint at ``source``) to ``out``.
 
     ``fmt`` is ``"torch-export"`` (``torch.export.export`` + ``torch.export.save``) or ``"onnx"``
-    (``torch.onnx.export(..., dynamo=True)``, which needs ``pip install 'aicbf-torch[export]'``).
+    (``torch.onnx.export(..., dynamo=True)``, which needs ``pip install 'aicbf-torch[export]'``). Either way
+    ``out`` is one file holding the program and its weights (ONNX without an external ``.data`` file).
     A checkpoint of a user network needs ``module=`` a fresh instance of it (as for ``load_observer``).
     Returns the signature (see the module docstring). Raises :class:`ConfigError` for an unknown format
     or a program the exporter cannot produce, naming why.
@@ -145,8 +142,14 @@ def _onnx_export(rates: nn.Module, inputs: tuple[torch.Tensor, ...], out: Path) 
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore", FutureWarning)
             torch.onnx.export(rates, inputs, str(out), dynamo=True, input_names=["zhat", "y"],
-                              output_names=["zhat_dot"], verbose=False, report=False)
+                              output_names=["zhat_dot"], verbose=False, report=False, external_data=False)
+    except OSError as exc:
+        raise ConfigError(f"could not write {out}: {exc.strerror or exc}; check the folder's permissions and the "
+                          "free space") from exc
     except Exception as exc:  # noqa: BLE001 - the exporter raises many kinds; all mean "this network has no ONNX form"
+        if isinstance(exc.__cause__ or exc.__context__, OSError):
+            raise ConfigError(f"could not write {out}: {exc.__cause__ or exc.__context__}; check the folder's "
+                              "permissions and the free space") from exc
         raise ConfigError(
             f"ONNX export of the observer's rates failed ({type(exc).__name__}: {_first_line(exc)}); an operator "
             "of this network has no ONNX form in this torch — use --format torch-export"

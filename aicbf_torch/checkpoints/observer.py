@@ -20,6 +20,7 @@ broadcast a checkpoint with ``B = 1`` (or ``N = 1``) to a bank of any batch size
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import os
 import subprocess
@@ -502,6 +503,15 @@ def _copy_into(bank: ObserverBank, tensors: dict[str, torch.Tensor], info: Check
             "architecture, or re-create the checkpoint"
         )
     bank.load_state_dict(values, strict=True)
+    bank.loaded_from = checkpoint_reference(info)
+
+
+def checkpoint_reference(info: CheckpointInfo) -> dict:
+    """What a run records of the checkpoint it started from: ``{"path", "trained_on", "weights_sha256"}``, the
+    last the SHA-256 of the stored tensors' own checksums (in name order), which names the weights whatever the
+    file is called."""
+    digest = hashlib.sha256("".join(f"{name}:{info.checksums[name]};" for name in sorted(info.checksums)).encode())
+    return {"path": info.path, "trained_on": info.provenance.get("scenario"), "weights_sha256": digest.hexdigest()}
 
 
 def _check_dtype(dtype: torch.dtype | None) -> None:

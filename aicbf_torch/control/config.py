@@ -54,13 +54,16 @@ class ControllerConfig:
         p: weight of ``delta^2`` in eq. (38) (paper: 0.5).
         clf: ``lyapunov`` (``V = e^T P e``, the scenarios' default) or ``paper`` (``V = 1/2 e^T e``).
         clf_rate: ``c`` of the CLF row ``Lf_V + Lg_V u + c V <= delta``.
-        class_k, class_k_gain: the outer extended class-K function ``a`` of the barrier rows.
-        hocbf_class_k, hocbf_gain: the inner ``alpha1`` of ``psi1 = h' + alpha1(h)``
-            (relative-degree-2 barriers only).
+        class_k: the outer extended class-K function ``a`` of the barrier rows, by name (``linear``, ...).
+        class_k_gain: the gain of ``a`` (``a(psi) = gain * psi`` for ``linear``) [1/s].
+        hocbf_class_k: the inner ``alpha1`` of ``psi1 = h' + alpha1(h)``, by name (relative-degree-2 barriers
+            only).
+        hocbf_gain: the gain of ``alpha1`` (``k1`` of ``alpha1(h) = k1 h`` for ``linear``) [1/s].
         r_min: safety radius of the barriers.
         gamma: the margin's constant, ``margin = |ytilde| / sqrt(gamma)`` (paper: 1.5).
-        u_min, u_max: input box: ``None``, one number, or one per input (``+-inf`` for none). Without a
-            box the QP may return any input its rows ask for.
+        u_min: the input box's lower side: ``None``, one number, or one per input (``-inf`` for none). Without
+            a box the QP may return any input its rows ask for.
+        u_max: the input box's upper side, as ``u_min`` (``+inf`` for none).
         u_plausible: a bound on every input's magnitude (for the planar UAV, an acceleration in m/s^2)
             beyond which a scenario-step is counted (``implausible_input_steps`` in the run summary) and
             warned about once; enforced only by ``on_implausible``.
@@ -77,7 +80,8 @@ class ControllerConfig:
         margin_rate: include the margin's own time derivative (needs ``ytilde_dot``).
         zhat_ddot: ``observer`` (``zhat''[pos] = zhat'[vel]``) or ``zero`` for relative-degree-2 rows
             when the caller passes no ``zhat_ddot``.
-        position_indices, velocity_indices: state layout (planar UAV: ``(0, 1)``, ``(2, 3)``).
+        position_indices: the position entries of the local state (planar UAV: ``(0, 1)``).
+        velocity_indices: the velocity entries of the local state (planar UAV: ``(2, 3)``).
         on_nonfinite: what a barrier value or row holding NaN or Inf does: ``raise`` (stop the run with
             an error naming the barrier) or ``fallback`` (apply the fallback input there, counted in
             ``nonfinite_rows_steps`` and ``qp_failures``).

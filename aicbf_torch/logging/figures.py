@@ -409,6 +409,8 @@ def fig9_barriers(record: SimulationRecord, scenario: int = 0, caption: str | No
     h_true = _np(record.h_true[:, scenario])
     fig = _new_figure((7.0, 5.6))
     axes = fig.subplots(2, 1, sharex=True)
+    # the position barriers are distances less the safety radius; the paper's AI-CBF's norm mixes units
+    unit = " [m]" if (record.meta or {}).get("barrier") in ("position_hocbf", "cbf") else ""
     for ax, h, label in (
         (axes[0], h_est, "controller barrier h_i (estimates and margin)"),
         (axes[1], h_true, "true barrier h_i (true states)"),
@@ -419,7 +421,7 @@ def fig9_barriers(record: SimulationRecord, scenario: int = 0, caption: str | No
         finite = h[np.isfinite(h)]
         low = f"min {finite.min():.3g}" if finite.size else "no finite value"
         ax.set_title(f"{label}: {low}", fontsize=9)
-        ax.set_ylabel("h_i")
+        ax.set_ylabel(f"h_i{unit}")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="best")
     axes[-1].set_xlabel("t [s]")
@@ -441,11 +443,14 @@ def fig10_delta(record: SimulationRecord, scenario: int = 0, caption: str | None
     if positive.size and finite.max() > 100 * np.median(positive):
         ax.set_yscale("symlog", linthresh=max(float(np.median(positive)), 1e-6))
         _plain_ticks(ax)
+        top = 2.0 * float(finite.max())  # room above the largest spike (autoscale clips it on a symlog axis)
         if float(np.nanmin(delta)) >= -1e-9 * float(finite.max()):
-            ax.set_ylim(bottom=0.0)  # delta >= 0 up to round-off: no empty negative decades
-        ax.set_ylabel("delta [-] (symmetric log scale)")
+            ax.set_ylim(0.0, top)  # delta >= 0 up to round-off: no empty negative decades
+        else:
+            ax.set_ylim(top=top)
+        ax.set_ylabel("delta [units of dV/dt]\n(symmetric log scale)")
     else:
-        ax.set_ylabel("delta [-]")
+        ax.set_ylabel("delta [units of dV/dt]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     return _finish(fig, "CLF relaxation", record, caption)

@@ -94,7 +94,7 @@ def save_swarm_snapshots(record: SwarmRecord, path: str | Path, b: int = 0, titl
 
 
 def save_swarm_animation(record: SwarmRecord, path: str | Path, b: int = 0, *, frames: int = 40, fps: int = 8,
-                         dpi: int = 60) -> Path:
+                         dpi: int = 90) -> Path:
     """Write a GIF of scenario ``b`` (see the module docstring) with at most ``frames`` frames; returns the path.
 
     Raises:
@@ -116,21 +116,25 @@ def save_swarm_animation(record: SwarmRecord, path: str | Path, b: int = 0, *, f
     r = float(record.meta.get("safety_radius", 0.5))
     t = record.t.cpu().numpy()
     ks = np.unique(np.linspace(0, k_all - 1, min(frames, k_all)).round().astype(int))
-    fig = Figure(figsize=(4.2, 4.2))
+    side = 5.6  # inches: 504 px at the default dpi, with ticks one can read
+    fig = Figure(figsize=(side, side))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     xlim, ylim = _limits(p, goals)
     ax.set_xlim(*xlim)
     ax.set_ylim(*ylim)
     ax.set_aspect("equal")
-    ax.tick_params(labelsize=6)
+    ax.tick_params(labelsize=8)
+    ax.set_xlabel("x [m]", fontsize=9)
+    ax.set_ylabel("y [m]", fontsize=9)
+    ax.grid(alpha=0.3)
     ax.scatter(goals[:, 0], goals[:, 1], marker="x", c=colors, s=12, lw=0.8)
     est_colors = colors[owner.reshape(-1)] if m > 1 else colors[:0]
     est = ax.scatter(np.zeros((0, 2))[:, 0], np.zeros((0, 2))[:, 1], s=14, facecolors="none", edgecolors=est_colors,
                      lw=0.7, alpha=0.9, zorder=3)
-    size = (r / 2 * 72 * 4.2 / (xlim[1] - xlim[0])) ** 2 * 3.1416  # a disc of radius r / 2 in points^2
+    size = (r / 2 * 72 * side * 0.8 / (xlim[1] - xlim[0])) ** 2 * 3.1416  # a disc of radius r / 2 in points^2
     true = ax.scatter(p[0, :, 0], p[0, :, 1], s=max(size, 4.0), c=colors, alpha=0.8, lw=0)
-    label = ax.set_title("", fontsize=8)
+    label = ax.set_title("", fontsize=9)
     meta = record.meta
 
     def draw(frame: int):

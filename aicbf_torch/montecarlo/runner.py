@@ -25,9 +25,9 @@ from typing import Any
 
 from ..exceptions import AicbfError, ConfigError, Interrupted
 from ..jsonsafe import dumps
+from ..parallel import BACKENDS
 from ..sweeps.results import ResultStore, latest_rows, read_rows, row_problem
 
-BACKENDS = ("local", "ray")
 ROW_KEYS = (
     "scenario", "seed", "collisions", "collided_with", "first_collision_time", "collision_causes",
     "min_true_distance", "min_true_distance_per_agent", "min_true_h", "min_est_h", "goal_error", "reached_goal",

@@ -42,6 +42,10 @@ class ObserverBank(nn.Module):
 
     Buffers: ``A, C, H, A_c = A - H C, C_pinv (n, p)``, ``zhat (B, N, n)``; ``model_offset (B, N, n)``
     ``= -A zref`` (not saved in checkpoints: it is set anew by every :meth:`reset`).
+
+    ``loaded_from`` says which checkpoint the weights came from (``{"path", "trained_on", "weights_sha256"}``,
+    set by :func:`~aicbf_torch.checkpoints.load_into` and :func:`~aicbf_torch.checkpoints.load_observer`), or is
+    ``None`` for weights that start untrained; a run's ``summary.json`` records it as ``observer_checkpoint``.
     """
 
     def __init__(
@@ -58,6 +62,7 @@ class ObserverBank(nn.Module):
         if reference not in MODEL_REFERENCES:
             raise ConfigError(f"reference {reference!r} is unknown; valid: {', '.join(MODEL_REFERENCES)}")
         self.reference = reference
+        self.loaded_from: dict | None = None
         A_np, C_np = as_matrix("A", A), as_matrix("C", C)
         check_system_shapes(A_np, C_np)
         check_hurwitz("A", A_np)

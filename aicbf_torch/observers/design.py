@@ -116,9 +116,12 @@ def warn_if_output_hides_states(C: np.ndarray) -> None:
     if has_full_column_rank(C):
         return
     text = (
-        f"C of shape {C.shape} has no full column rank: the paper's law (19), W' = alpha phi e^T C, "
-        "adapts only the output-visible rows of W^T phi; the unmeasured states are estimated by A and "
-        "H alone. Use law='static' (adapts all rows through A_c^-1) or measure the full state."
+        f"C of shape {C.shape} has rank {int(np.linalg.matrix_rank(C))} < {C.shape[1]}: the outputs see only part "
+        "of the state (expected for a positions-only sensor, as in the shipped scenarios without /full-output), "
+        "and the paper's law (19), "
+        "W' = alpha phi e^T C, then adapts only the measured rows of W^T phi, and the unmeasured states are "
+        "estimated by A and H alone. This is the method's limit, not a mistake in the settings; for learning "
+        "every row use law.name = 'static' (through A_c^-1), or measure the full state."
     )
     case = (tuple(C.shape), int(np.linalg.matrix_rank(C)))
     action = _filter_action(text, UserWarning)

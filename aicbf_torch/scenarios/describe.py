@@ -32,10 +32,20 @@ def _plain(text: str) -> str:
 
 
 def field_docs(cls: type) -> dict[str, str]:
-    """The one-line doc of each field named in ``cls``'s ``Attributes:`` docstring section.
+    """The one-line doc of each field named in ``cls``'s ``Attributes:`` docstring section, or in a base
+    class's (a subclass documents what it adds; the fields it inherits keep their base class's docs).
 
     An entry ``a, b: text`` documents both ``a`` and ``b``; continuation lines are joined.
     """
+    inherited: dict[str, str] = {}
+    for base in reversed(cls.__mro__[1:]):
+        if base is not object and base.__doc__:
+            inherited.update(_own_field_docs(base))
+    return {**inherited, **_own_field_docs(cls)}
+
+
+def _own_field_docs(cls: type) -> dict[str, str]:
+    """The docs of the fields of ``cls``'s own ``Attributes:`` section (:func:`field_docs`)."""
     lines = inspect.cleandoc(cls.__doc__ or "").splitlines()
     docs: dict[str, list[str]] = {}
     current: list[str] = []

@@ -8,11 +8,50 @@
 The command line is ``aicbf ablate SWEEP.toml --out DIR`` (:func:`add_ablate_command`).
 """
 
-from .cli import add_ablate_command, cmd_ablate
-from .report import plot_axis, summary_markdown, write_reports
-from .results import VOLATILE_FIELDS, ResultStore, comparable_row, latest_rows, read_rows, rows_to_csv
-from .runner import BACKENDS, RunTask, SweepOutcome, execute_run, run_metrics, run_sweep, time_to_converge
-from .spec import AXIS_KEYS, RunSpec, Sweep, config_hash, dry_build, load_sweep, parse_sweep
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from .._lazy import lazy_exports
+
+_LAZY: dict[str, str] = {
+    "add_ablate_command": ".cli",
+    "cmd_ablate": ".cli",
+    "plot_axis": ".report",
+    "summary_markdown": ".report",
+    "write_reports": ".report",
+    "VOLATILE_FIELDS": ".results",
+    "ResultStore": ".results",
+    "comparable_row": ".results",
+    "latest_rows": ".results",
+    "read_rows": ".results",
+    "rows_to_csv": ".results",
+    "BACKENDS": ".runner",
+    "RunTask": ".runner",
+    "SweepOutcome": ".runner",
+    "execute_run": ".runner",
+    "run_metrics": ".runner",
+    "run_sweep": ".runner",
+    "time_to_converge": ".runner",
+    "AXIS_KEYS": ".spec",
+    "RunSpec": ".spec",
+    "Sweep": ".spec",
+    "config_hash": ".spec",
+    "dry_build": ".spec",
+    "load_sweep": ".spec",
+    "parse_sweep": ".spec",
+}
+"""Each public name and the submodule it comes from (imported on first use, so that a light submodule
+such as the command line's parser builder imports no torch)."""
+
+if TYPE_CHECKING:
+    from .cli import add_ablate_command, cmd_ablate
+    from .report import plot_axis, summary_markdown, write_reports
+    from .results import VOLATILE_FIELDS, ResultStore, comparable_row, latest_rows, read_rows, rows_to_csv
+    from .runner import BACKENDS, RunTask, SweepOutcome, execute_run, run_metrics, run_sweep, time_to_converge
+    from .spec import AXIS_KEYS, RunSpec, Sweep, config_hash, dry_build, load_sweep, parse_sweep
+
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 __all__ = [
     "AXIS_KEYS",

@@ -15,20 +15,24 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..data import resolve
 from ..exceptions import AicbfError, ConfigError, SweepError
 from ..outputs import Owner, output_path, prepare_output_dir
-from ..scenarios import parse_value
+from ..parallel import BACKENDS
 from .results import RESULTS_NAME, folder_rows
-from .runner import BACKENDS, run_sweep
-from .spec import Sweep, check_runs, load_sweep
+
+if TYPE_CHECKING:
+    from .spec import Sweep
 
 SWEEP_FILES = frozenset({RESULTS_NAME, "results.csv", "summary.md", "plots", "tb", "checkpoints", "sweep.json"})
 """The outputs of a sweep folder (besides hidden lock and temporary files)."""
 
 
 def _parse_sets(items: list[str]) -> dict[str, object]:
+    from ..scenarios import parse_value
+
     overrides: dict[str, object] = {}
     for item in items:
         key, sep, value = item.partition("=")
@@ -88,6 +92,8 @@ def sweep_owner(sweep: Sweep) -> Owner:
 
 
 def _dry_run(sweep: Sweep) -> int:
+    from .spec import check_runs
+
     problems = check_runs(sweep)
     if problems:
         raise SweepError(f"sweep file {sweep.source}: {len(problems)} of {len(sweep.runs)} runs cannot be built: "
@@ -102,6 +108,8 @@ def _dry_run(sweep: Sweep) -> int:
 def cmd_ablate(args: argparse.Namespace) -> int:
     """Validate the sweep file, run what is not finished yet, write the reports; returns the exit code."""
     from ..cli import report_error
+    from .runner import run_sweep
+    from .spec import load_sweep
 
     try:
         out = output_path(args.out)

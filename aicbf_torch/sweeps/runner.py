@@ -31,10 +31,9 @@ from typing import Any
 import torch
 
 from ..exceptions import Interrupted, SweepError
+from ..parallel import BACKENDS
 from .results import ResultStore, json_clean, latest_rows, rows_to_csv, write_text_atomic
 from .spec import RunSpec, Sweep
-
-BACKENDS = ("local", "ray")
 
 
 @dataclass(frozen=True)
