@@ -18,7 +18,7 @@ NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 KERNEL = "aicbf-test-python"
 SMALL: dict[str, dict] = {
     "01_paper_reproduction": {"T": 0.5, "FIG11_T": 0.3, "TENSORBOARD": False},
-    "02_observer_ablation": {"SEEDS": [0], "T": 0.2, "WORKERS": 1},
+    "02_observer_ablation": {"SEEDS": "0:2", "T": 0.3, "WORKERS": 1},
     "03_checkpoints": {"T_TRAIN": 0.5, "T_RUN": 0.3, "WINDOW": 0.1},
     "04_your_observer": {"T_TRAIN": 0.5, "SEEDS": [0, 1, 2], "T_MC": 0.3},
 }
@@ -27,7 +27,7 @@ WRITES: dict[str, list[str]] = {
     "01_paper_reproduction": ["summary.json", "fig4_snapshots.png", "fig5_trajectories.png", "fig6a_estimates.png",
                               "fig7_weights.png", "fig8_tracking.png", "fig9_barriers.png", "fig10_delta.png",
                               "fig11/fig11_comparison.png", "fig11/comparison.json"],
-    "02_observer_ablation": ["*/results.jsonl", "*/summary.md", "*/estimation_error.png"],
+    "02_observer_ablation": ["*/results.jsonl", "*/ranking.md", "*/ranking.png", "*/sweep.json"],
     "03_checkpoints": ["paper-full-output.safetensors", "warm_start.png"],
     "04_your_observer": ["my_observer.safetensors", "montecarlo.json", "montecarlo.md", "montecarlo.png"],
 }

@@ -26,7 +26,8 @@ from .results import RESULTS_NAME, folder_rows
 if TYPE_CHECKING:
     from .spec import Sweep
 
-SWEEP_FILES = frozenset({RESULTS_NAME, "results.csv", "summary.md", "plots", "tb", "checkpoints", "sweep.json"})
+SWEEP_FILES = frozenset({RESULTS_NAME, "results.csv", "summary.md", "plots", "tb", "checkpoints", "sweep.json",
+                         "ranking.md", "ranking.json", "ranking.png"})
 """The outputs of a sweep folder (besides hidden lock and temporary files)."""
 
 
@@ -98,6 +99,13 @@ def _dry_run(sweep: Sweep) -> int:
     if problems:
         raise SweepError(f"sweep file {sweep.source}: {len(problems)} of {len(sweep.runs)} runs cannot be built: "
                          + "; ".join(problems))
+    mc = sweep.montecarlo
+    if mc is not None:
+        print(f"sweep {sweep.name}: {len(sweep.runs)} valid configurations, each a Monte Carlo of {len(mc.seeds)} "
+              f"scenarios of {mc.family} in {', '.join(mc.modes)} (T = {mc.T:g} s)")
+        for run in sweep.runs:
+            print(f"  {run.index:4d} {({k: v for k, v in run.params.items() if k != 'seed'})}")
+        return 0
     print(f"sweep {sweep.name}: {len(sweep.runs)} valid runs of scenario {sweep.scenario} "
           f"(axes: {', '.join(sweep.axis_names)})")
     for run in sweep.runs:
@@ -113,14 +121,18 @@ def cmd_ablate(args: argparse.Namespace) -> int:
 
     try:
         out = output_path(args.out)
+        montecarlo = {"family": getattr(args, "family", None), "seeds": getattr(args, "seeds", None),
+                      "modes": getattr(args, "modes", None)}
         sweep = load_sweep(resolve("sweeps", args.sweep), base_overrides=_parse_sets(args.set or []),
-                           report_all=args.dry_run)
+                           report_all=args.dry_run, montecarlo=montecarlo)
         if args.dry_run:
             return _dry_run(sweep)
         if args.workers is not None and args.workers < 1:
             raise SweepError(f"--workers must be a positive integer, got {args.workers}")
         check_unlocked(out)
         out = prepare_output_dir(out, overwrite=getattr(args, "overwrite", False), owner=sweep_owner(sweep))
+        if sweep.montecarlo is not None:
+            return _closed_loop(sweep, out, args)
         outcome = run_sweep(
             sweep,
             out,
@@ -144,6 +156,29 @@ def cmd_ablate(args: argparse.Namespace) -> int:
               "again to resume", file=sys.stderr)
         return 128 + outcome.interrupted
     return 1 if outcome.failed else 0
+
+
+def _closed_loop(sweep: Sweep, out: Path, args: argparse.Namespace) -> int:
+    """Run a closed-loop ablation (a sweep with ``[montecarlo]``) and print where its ranking is."""
+    from ..exceptions import Interrupted
+    from .closed_loop import run_closed_loop_sweep
+
+    mc = sweep.montecarlo
+    workers = args.workers or os.cpu_count() or 1
+    try:
+        doc = run_closed_loop_sweep(sweep, out, workers=workers, backend=args.backend, progress=not args.quiet)
+    except Interrupted as stop:
+        print(f"stopped by signal {stop.signum}; the finished rows are kept and ranked in {out}/ranking.md: run "
+              "the same command again to resume", file=sys.stderr)
+        return stop.code
+    best = doc["entries"][0] if doc["entries"] else None
+    print(f"sweep {sweep.name}: {len(sweep.runs)} configurations x {len(mc.modes)} modes on {mc.family}, "
+          f"{len(mc.seeds)} seeds each, rows in {out}/{RESULTS_NAME}")
+    if best is not None:
+        print(f"best: {best['configuration']} [{best['mode']}]: collisions {100 * best['collision_rate']:.1f} %, "
+              f"goals {100 * best['goal_rate']:.1f} %")
+    print(f"wrote {out}/ranking.md, ranking.json and ranking.png")
+    return 0
 
 
 ABLATE_DESCRIPTION = """\
@@ -185,6 +220,11 @@ def add_ablate_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a [base] setting by dotted key, e.g. --set T=2.0 (changes the run ids); "
                    "`aicbf config SCENARIO` lists every key with its value and doc")
+    p.add_argument("--family", help="run every configuration as a Monte Carlo of this seeded family (a closed-loop "
+                   "ablation; sets montecarlo.family), e.g. random")
+    p.add_argument("--seeds", help='the closed-loop ablation\'s seeds, "A:B" (sets montecarlo.seeds), e.g. 0:200')
+    p.add_argument("--modes", help="the closed-loop ablation's modes, comma-separated (sets montecarlo.modes), "
+                   "e.g. raicbf,aicbf")
     p.add_argument("--checkpoints", action="store_true", help="save every trained observer bank")
     p.add_argument("--no-tensorboard", action="store_true", help="skip the per-run TensorBoard events")
     p.add_argument("--retry-failed", action="store_true", help="redo the runs recorded as failed")

@@ -96,12 +96,39 @@ class RunSpec:
     overrides: dict[str, Any]
 
 
+MONTECARLO_KEYS: dict[str, str] = {
+    "family": "a seeded scenario family (`aicbf list`: random, random-N, maneuver, ...; required)",
+    "seeds": 'the seeds of the family, "A:B" (A to B - 1) or a list; each configuration runs every one (required)',
+    "modes": 'the modes each configuration runs in, e.g. ["raicbf", "aicbf"] (required)',
+    "T": "the duration of every run [s] (default: the family's Monte Carlo default)",
+}
+"""The keys of a sweep file's ``[montecarlo]`` table: the closed-loop ablation's family, seeds and modes."""
+
+
+@dataclass(frozen=True)
+class MonteCarloSpec:
+    """What a closed-loop ablation runs each configuration on: ``family`` at every seed in every mode.
+
+    Attributes:
+        family: a seeded family (``random``, ``random-N``, ``maneuver``, each also ``/full-output``).
+        seeds: the family's seeds, each a distinct scenario.
+        modes: the modes every configuration runs in (``raicbf``, ``aicbf``, ``raicbf:kalman``, ...).
+        T: the duration of every run [s].
+    """
+
+    family: str
+    seeds: list[int]
+    modes: list[str]
+    T: float
+
+
 @dataclass
 class Sweep:
     """A validated sweep: the settings of ``[sweep]`` and the expanded list of runs.
 
     ``axes`` maps each axis name (as written in the file) to its dotted key; ``runs`` is in a
-    fixed order (grid: file order of the axes, seeds innermost).
+    fixed order (grid: file order of the axes, seeds innermost). With a ``[montecarlo]`` table
+    (``montecarlo``) every run is one configuration, run as a batched Monte Carlo of the family's seeds.
     """
 
     name: str
@@ -117,6 +144,7 @@ class Sweep:
     converge_on: str = "position"
     source: str = ""
     dropped: list[dict[str, Any]] = field(default_factory=list)
+    montecarlo: MonteCarloSpec | None = None
 
     @property
     def axis_names(self) -> list[str]:
@@ -148,6 +176,7 @@ class Sweep:
             "source": self.source,
             "runs": [dataclasses.asdict(r) for r in self.runs],
             "dropped": self.dropped,
+            "montecarlo": None if self.montecarlo is None else dataclasses.asdict(self.montecarlo),
         }
 
 
@@ -288,7 +317,7 @@ def _check_table(table: Any, name: str, where: str) -> dict[str, Any]:
 
 
 def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mapping[str, Any] | None = None,
-                *, report_all: bool = False) -> Sweep:
+                *, report_all: bool = False, montecarlo: Mapping[str, Any] | None = None) -> Sweep:
     """Validate the parsed sweep file ``data`` and expand it into runs.
 
     Args:
@@ -297,6 +326,8 @@ def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mappi
         base_overrides: dotted settings applied after ``[base]`` (e.g. ``{"T": 1.0}`` for a quick run).
         report_all: go on past an invalid axis value or configuration and raise one error listing all
             of them (what ``aicbf ablate --dry-run`` reports) instead of stopping at the first.
+        montecarlo: keys of a ``[montecarlo]`` table (:data:`MONTECARLO_KEYS`) set on top of the file's (what
+            ``aicbf ablate --family/--seeds/--modes`` pass): the sweep becomes a closed-loop ablation.
 
     Raises:
         SweepError: an unknown table or key, a bad value, or an invalid combination (unless
@@ -306,12 +337,22 @@ def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mappi
     if not isinstance(data, Mapping):
         raise SweepError(f"{where}a sweep is a table with [sweep], [base] and [axes], got {type(data).__name__}")
     problems: list[str] = []
-    unknown_tables = set(data) - {"sweep", "base", "axes"}
+    unknown_tables = set(data) - {"sweep", "base", "axes", "montecarlo"}
     if unknown_tables:
         raise SweepError(
-            f"{where}unknown table(s) {sorted(unknown_tables)}; a sweep file has [sweep], [base] and [axes]"
+            f"{where}unknown table(s) {sorted(unknown_tables)}; a sweep file has [sweep], [base] and [axes] (and "
+            "[montecarlo] for a closed-loop ablation over a family)"
         )
-    settings = _check_table(data.get("sweep"), "sweep", where)
+    settings = dict(_check_table(data.get("sweep"), "sweep", where))
+    mc_table = dict(_check_table(data.get("montecarlo"), "montecarlo", where))
+    mc_table.update({k: v for k, v in (montecarlo or {}).items() if v is not None})
+    montecarlo = None
+    if mc_table:
+        montecarlo = _montecarlo_spec(mc_table, where)
+        if "seeds" in settings:
+            raise SweepError(f"{where}sweep.seeds and montecarlo.seeds both give seeds; a closed-loop ablation runs "
+                             "the family's seeds of [montecarlo]: remove sweep.seeds")
+        settings.setdefault("scenario", montecarlo.family)
     base = dict(_check_table(data.get("base"), "base", where))
     base.update(base_overrides or {})
     raw_axes = _check_table(data.get("axes"), "axes", where)
@@ -398,6 +439,12 @@ def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mappi
         axes[name] = dotted
         specs[name] = spec
 
+    if montecarlo is not None:
+        reserved = sorted({"seed", "mode", "T", "record_every", "batch", "batch_jitter"}
+                          & ({*axes.values()} | set(base)))
+        if reserved:
+            raise SweepError(f"{where}{', '.join(reserved)} set by [base] or [axes]: a closed-loop ablation sets "
+                             "them itself (the seeds, modes and T of [montecarlo])")
     seeds = settings.get("seeds")
     if "seed" in axes or any(d == "seed" for d in axes.values()):
         if seeds is not None:
@@ -413,6 +460,16 @@ def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mappi
             or any(isinstance(s, bool) or not isinstance(s, int) for s in seeds) or len(set(seeds)) != len(seeds)):
         raise SweepError(f"{where}sweep.seeds = {seeds!r}; give distinct integers, e.g. seeds = [0, 1]")
 
+    if montecarlo is None and len(seeds) > 1:
+        from ..scenarios.families import parse_family
+
+        if parse_family(scenario) is None:
+            warnings.warn(
+                f"{where}sweep.seeds = {seeds}: scenario {scenario!r} is fixed (its geometry does not depend on the "
+                "seed), so its runs differ by seed only where a setting draws from it; for distinct scenarios name "
+                "a family in a [montecarlo] table (a closed-loop ablation, docs/sweeps.md)",
+                stacklevel=2,
+            )
     skip_invalid = settings.get("skip_invalid", False)
     combos = _combinations(specs, method, settings.get("samples", 0), sample_seed)
     valid_combos: list[dict[str, Any]] = []
@@ -481,7 +538,52 @@ def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mappi
         converge_on=converge_on,
         source=source,
         dropped=dropped,
+        montecarlo=montecarlo,
     )
+
+
+def _montecarlo_spec(table: dict[str, Any], where: str) -> MonteCarloSpec:
+    """The validated ``[montecarlo]`` table (:data:`MONTECARLO_KEYS`)."""
+    unknown = set(table) - set(MONTECARLO_KEYS)
+    if unknown:
+        raise SweepError(f"{where}unknown key(s) montecarlo.{', montecarlo.'.join(sorted(unknown))}; valid keys: "
+                         f"{', '.join(MONTECARLO_KEYS)}")
+    missing = [k for k in ("family", "seeds", "modes") if k not in table]
+    if missing:
+        raise SweepError(f"{where}[montecarlo] needs {', '.join(missing)}, e.g. family = \"random\", "
+                         "seeds = \"0:200\", modes = [\"raicbf\", \"aicbf\"]")
+    from ..modes import split_mode
+    from ..montecarlo.runner import default_T, parse_seeds
+    from ..scenarios.families import require_family
+
+    family = table["family"]
+    try:
+        if not isinstance(family, str):
+            raise SweepError(f"montecarlo.family = {family!r}; give a family name, e.g. \"random\"")
+        require_family(family)
+        raw = table["seeds"]
+        if isinstance(raw, str):
+            seeds = parse_seeds(raw)
+        elif (isinstance(raw, list) and raw and all(isinstance(s, int) and not isinstance(s, bool) for s in raw)
+              and len(set(raw)) == len(raw)):
+            seeds = list(raw)
+        else:
+            raise SweepError(f"montecarlo.seeds = {raw!r}; give \"A:B\" or distinct integers, e.g. \"0:200\"")
+        modes = table["modes"]
+        if isinstance(modes, str):
+            modes = [m.strip() for m in modes.split(",") if m.strip()]
+        if not isinstance(modes, list) or not modes or not all(isinstance(m, str) for m in modes):
+            raise SweepError(f"montecarlo.modes = {table['modes']!r}; give a list of modes, e.g. [\"raicbf\"]")
+        for m in modes:
+            split_mode(m)
+        T = table.get("T", default_T(family))
+        if isinstance(T, bool) or not isinstance(T, (int, float)) or not math.isfinite(T) or T <= 0:
+            raise SweepError(f"montecarlo.T = {T!r}; give a duration > 0 in seconds, e.g. 15.0")
+    except SweepError as exc:
+        raise SweepError(f"{where}{exc}") from exc
+    except AicbfError as exc:
+        raise SweepError(f"{where}[montecarlo]: {exc}") from exc
+    return MonteCarloSpec(family=family, seeds=seeds, modes=list(dict.fromkeys(modes)), T=float(T))
 
 
 def _fmt(combo: Mapping[str, Any]) -> str:
@@ -526,13 +628,13 @@ def _combinations(specs: dict[str, list[Any] | dict[str, Any]], method: str, sam
 
 
 def load_sweep(path: str | Path, base_overrides: Mapping[str, Any] | None = None, *,
-               report_all: bool = False) -> Sweep:
+               report_all: bool = False, montecarlo: Mapping[str, Any] | None = None) -> Sweep:
     """Read and validate the sweep file ``path`` (see the module docstring for the format).
 
     ``path`` may also name a shipped sweep (``quick``, ``notebooks/sweeps/quick.toml``) from any folder
     (:func:`aicbf_torch.data.resolve`). ``base_overrides``: dotted settings applied on top of ``[base]``,
     e.g. ``{"T": 1.0}``;
-    ``report_all``: see :func:`parse_sweep`.
+    ``report_all``, ``montecarlo``: see :func:`parse_sweep`.
 
     Raises:
         SweepError: the file is missing, not UTF-8, not TOML, or holds a bad key or value (named).
@@ -557,4 +659,5 @@ def load_sweep(path: str | Path, base_overrides: Mapping[str, Any] | None = None
         raise SweepError(f"sweep file {path} is not valid TOML: {exc}") from exc
     except RecursionError as exc:
         raise SweepError(f"sweep file {path} nests arrays or tables too deeply to read; flatten it") from exc
-    return parse_sweep(data, source=str(path), base_overrides=base_overrides, report_all=report_all)
+    return parse_sweep(data, source=str(path), base_overrides=base_overrides, report_all=report_all,
+                       montecarlo=montecarlo)
