@@ -74,7 +74,8 @@ def _config(args: argparse.Namespace) -> ScenarioConfig:
     if getattr(args, "config", None) is not None:
         settings = _settings_file(args.config)
         named = settings.get("name")
-        if args.scenario is not None and named is not None and named != args.scenario:
+        if (args.scenario is not None and named is not None and named != args.scenario
+                and get_scenario(args.scenario).name != named):
             raise ConfigError(f"--config {args.config} holds the settings of scenario {named!r}, not "
                               f"{args.scenario!r}; drop the scenario argument or edit the file's name")
         args.scenario = args.scenario or named
@@ -184,6 +185,30 @@ def _print_summary(summary: dict) -> None:
     shown = {k: summary[k] for k in keys if k in summary}
     shown["collided_with"] = _names(summary)
     print(json.dumps(shown, indent=2))
+    for line in health_lines(summary):
+        print(line)
+
+
+def health_lines(summary: dict) -> list[str]:
+    """One line per way a run went wrong that its numbers alone do not say: observers that lost stability, inputs
+    no vehicle has, failed QPs (each with the summary field that counts it and a setting that helps)."""
+    lines = []
+    unstable = summary.get("unstable_observers") or []
+    if unstable:
+        worst = max(summary.get("observer_max_real_eig") or [0.0])
+        lines.append(f"unstable observer(s) {', '.join(unstable)}: the linearisation A_c + dN/dzhat reached a real "
+                     f"eigenvalue of {worst:.3g} /s, so their estimates can run away (unstable_observers, "
+                     "observer_max_real_eig); a smaller law.alpha or bounded weights (law.sigma, law.w_max) hold them")
+    wild = summary.get("implausible_input_steps") or 0
+    if wild:
+        held = summary.get("implausible_fallback_steps") or 0
+        lines.append(f"the QP asked for inputs beyond controller.u_plausible in {wild} step(s) "
+                     f"(implausible_input_steps)" + (f"; held by the brake for {held} step(s)" if held else "")
+                     + ": the rows read estimates no vehicle could follow")
+    failed = summary.get("qp_failures") or 0
+    if failed:
+        lines.append(f"the QP failed in {failed} step(s) and the fallback input was applied (qp_failures)")
+    return lines
 
 
 def batch_table(summaries: list[dict]) -> str:
@@ -200,6 +225,11 @@ def batch_table(summaries: list[dict]) -> str:
     collided = sum(1 for s in summaries if _names(s))
     reached = sum(1 for s in summaries if s["reached_goal"])
     lines.append(f"{len(summaries)} scenarios: {collided} with a collision, {reached} reached the goal")
+    unstable = sum(1 for s in summaries if s.get("unstable_observers"))
+    wild = sum(1 for s in summaries if s.get("implausible_input_steps"))
+    if unstable or wild:
+        lines.append(f"{unstable} with an unstable observer (unstable_observers), {wild} with inputs beyond "
+                     "controller.u_plausible (implausible_input_steps)")
     return "\n".join(lines)
 
 

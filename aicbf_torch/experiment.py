@@ -52,12 +52,6 @@ def summary_document(result: SimulationResult, timing_s: dict[str, float] | None
     return doc
 
 
-def barrier_unit(barrier: str | None) -> str:
-    """The unit of a barrier's value: `` m`` for the position barriers (``position_hocbf``, ``cbf``: distances
-    less the safety radius), none for the paper's AI-CBF, whose norm mixes positions and velocities."""
-    return " m" if barrier in ("position_hocbf", "cbf") else ""
-
-
 def captions_from_summary(summary: dict) -> dict[str, str]:
     """Captions that state what the figures really show, measured on the true states (lengths in metres)."""
     collided = summary["collisions"]
@@ -68,7 +62,9 @@ def captions_from_summary(summary: dict) -> dict[str, str]:
     )
     goal = f"goal error {summary['goal_error']:.3f} m ({'reached' if summary['reached_goal'] else 'NOT reached'})"
     est = ", ".join(f"UAV-{i + 1} {e:.3f}" for i, e in enumerate(summary["final_est_error"]))
-    unit = barrier_unit(summary.get("barrier"))
+    from .barriers.library import barrier_unit
+
+    unit = f" {barrier_unit(summary.get('barrier'))}".rstrip()
     return {
         "fig4_snapshots": f"{summary['scenario']} [{summary['mode']}]: {goal}; {safety}",
         "fig5_trajectories": f"{goal}; {safety}",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -86,9 +85,10 @@ def cmd_run_swarm(args, cfg: SwarmConfig) -> int:
     default = Path("runs") / args.scenario.replace("/", "_") / cfg.mode
     out = prepare_output_dir(default if args.out is None else args.out, overwrite=args.overwrite)
     animate = bool(getattr(args, "animate", False))
-    report = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    from .cli import _stage_printer
+
     result = run_swarm_experiment(cfg, out, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
-                                  animate=animate, progress=not args.quiet, report=report)
+                                  animate=animate, progress=not args.quiet, report=_stage_printer(args))
     print_swarm_summary(result.summary)
     wrote = ["summary.json"] + ([] if args.no_figures else ["swarm_snapshots.png"]) + (["swarm.gif"] if animate else [])
     events = "" if args.no_tensorboard else f", TensorBoard events in {out}/tb"

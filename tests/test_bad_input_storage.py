@@ -456,7 +456,7 @@ needs_proc = pytest.mark.skipif(not Path("/proc/self/stat").exists() or os.name 
 
 
 @needs_proc
-def test_workers_die_within_seconds_when_the_ablate_parent_is_killed(tmp_path, wait_until):
+def test_workers_die_when_the_ablate_parent_is_killed(tmp_path, wait_until):
     sweep_file = tmp_path / "sweep.toml"
     sweep_file.write_text('[sweep]\nscenario = "paper"\nseeds = [0]\ntensorboard = false\n[base]\nT = 600.0\n'
                           '[axes]\nactivation = ["tanh", "sin"]\n')

@@ -27,8 +27,9 @@ def test_a_montecarlo_table_makes_one_run_per_configuration():
     assert sweep.scenario == "random-2" and [r.params for r in sweep.runs] == [
         {"activation": "tanh", "seed": 0}, {"activation": "sin", "seed": 0}]
     assert sweep.describe()["montecarlo"]["seeds"] == [0, 1, 2]
-    flags = parse_sweep({"sweep": {"name": "x", "scenario": "random"}, "axes": {"width": [8, 16]}},
-                        montecarlo={"family": "random", "seeds": "0:5", "modes": "raicbf,aicbf"})
+    with pytest.warns(UserWarning, match="sweep.scenario = 'random' give way to the family's scenarios"):
+        flags = parse_sweep({"sweep": {"name": "x", "scenario": "random"}, "axes": {"width": [8, 16]}},
+                            montecarlo={"family": "random", "seeds": "0:5", "modes": "raicbf,aicbf"})
     assert flags.montecarlo.modes == ["raicbf", "aicbf"] and flags.montecarlo.seeds == list(range(5))
 
 
@@ -109,3 +110,74 @@ def test_the_ranking_puts_fewer_collisions_first_then_more_goals_then_less_time(
         ("stuck", {}, [_row("raicbf", s, collided=False, reached=s > 0, time=2.0 if s else None) for s in range(3)]),
     ]
     assert [e["configuration"] for e in ranking(sweep, results)["entries"]] == ["fast", "slow", "stuck", "unsafe"]
+
+
+def test_the_command_line_judges_a_plain_sweep_over_a_family(tmp_path, capsys):
+    from aicbf_torch.cli import main
+
+    plain = tmp_path / "plain.toml"
+    plain.write_text('[sweep]\nname = "plain"\nscenario = "paper"\nseeds = [0]\n[base]\nT = 0.3\n'
+                     '[axes]\nwidth = [8, 16]\n')
+    out = tmp_path / "out"
+    with pytest.warns(UserWarning, match="give way to the family's scenarios; \\[base\\] T = 0.3 becomes"):
+        code = main(["ablate", str(plain), "--family", "random-2", "--seeds", "0:2", "--modes", "none", "--out",
+                     str(out), "--workers", "1", "--quiet"])
+    assert code == 0, capsys.readouterr().err
+    doc = json.loads((out / "ranking.json").read_text())
+    assert doc["complete"] and doc["T"] == 0.3 and [e["scenarios"] for e in doc["entries"]] == [2, 2]
+    assert doc["command"].startswith(f"aicbf ablate {plain} --family random-2 --seeds 0:2 --modes none")
+    assert json.loads((out / "sweep.json").read_text())["scenario"] == "random-2"
+    assert not list(out.glob("montecarlo.*"))  # the ranking is the report
+    assert "wrote" in capsys.readouterr().out
+    refused = tmp_path / "refused"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["ablate", str(plain), "--family", "random-2", "--seeds", "0:2", "--modes", "none", "--out",
+                     str(refused), "--checkpoints", "--retry-failed"]) == 2
+    assert "--checkpoints, --retry-failed apply to a plain sweep" in capsys.readouterr().err
+    assert not refused.exists()
+
+
+def test_a_stopped_ablation_ranks_what_finished_as_partial_and_resumes(tmp_path, monkeypatch):
+    from aicbf_torch.exceptions import Interrupted
+    from aicbf_torch.montecarlo import runner
+
+    sweep = parse_sweep(DOC, source="tiny.toml")
+    real = runner.run_montecarlo
+    calls = []
+
+    def stop_at_the_second(*args, **kwargs):
+        calls.append(kwargs["overrides"])
+        if len(calls) == 2:
+            raise Interrupted(15, rows=[])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr("aicbf_torch.montecarlo.run_montecarlo", stop_at_the_second)
+    with warnings.catch_warnings(), pytest.raises(Interrupted):
+        warnings.simplefilter("ignore")
+        run_closed_loop_sweep(sweep, tmp_path / "out", progress=False)
+    partial = json.loads((tmp_path / "out" / "ranking.json").read_text())
+    assert not partial["complete"] and {e["configuration"] for e in partial["entries"]} == {"activation=tanh"}
+    assert "**partial**" in (tmp_path / "out" / "ranking.md").read_text()
+    monkeypatch.setattr("aicbf_torch.montecarlo.run_montecarlo", real)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        done = run_closed_loop_sweep(sweep, tmp_path / "out", progress=False)
+    assert done["complete"] and len(done["entries"]) == 4
+
+
+def test_no_shipped_sweep_repeats_runs_over_seeds_of_a_fixed_scenario():
+    """No shipped sweep repeats identical runs over seeds of a fixed scenario; the closed-loop ones name a family
+    (``network_depth`` warns by design: it drops the invalid combinations of its grid)."""
+    from aicbf_torch.data import shipped_names
+    from aicbf_torch.sweeps import load_sweep
+
+    names = shipped_names("sweeps")
+    assert {"closed_loop_random", "risk_width_random", "quick"} <= set(names)
+    for name in names:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            sweep = load_sweep(name)
+        assert not [w for w in caught if "is fixed" in str(w.message)], name
+        if name.endswith("_random") and name != "law_random":
+            assert sweep.montecarlo is not None and len(sweep.montecarlo.seeds) == 200

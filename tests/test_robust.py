@@ -117,6 +117,26 @@ def test_observer_stability_is_reported_and_the_laws_can_bound_the_weights():
         simulate(get_scenario("paper", T=0.05, **{"law.sigma": -1.0}))
 
 
+def test_an_unstable_observer_is_named_in_the_summary_and_in_one_line_of_the_run():
+    from torch import nn
+
+    from aicbf_torch.cli import health_lines
+
+    net = nn.Linear(4, 4).double()
+    with torch.no_grad():  # N(zhat) = 10 zhat: A_c + dN/dzhat has eigenvalues near +7 /s
+        net.weight.copy_(10.0 * torch.eye(4, dtype=torch.float64))
+        net.bias.zero_()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        summary = simulate(get_scenario("paper/full-output", T=0.1, **{"law.alpha": 1e-6}), network=net).summary
+    assert summary["unstable_observers"] == ["UAV-1", "UAV-2", "UAV-3", "UAV-4"]
+    assert min(summary["observer_max_real_eig"]) > 0
+    (line,) = [x for x in health_lines(summary) if x.startswith("unstable observer")]
+    assert "UAV-1, UAV-2, UAV-3, UAV-4" in line and "law.alpha" in line
+    calm = simulate(get_scenario("paper/full-output", T=0.1)).summary
+    assert calm["unstable_observers"] == [] and not [x for x in health_lines(calm) if "unstable" in x]
+
+
 def test_robust_settings_that_cannot_work_are_refused():
     from aicbf_torch import FunctionBarrier
 

@@ -255,3 +255,14 @@ def make_barrier(name: str, *, options: dict | None = None, **context: object) -
             context[key] = tuple(context[key])
     labels = {key: f"controller.{key}" for key in BARRIER_CONTEXT}
     return cls(**select_options("barrier", name, cls, 0, context, {}, extra=options, strict=False, labels=labels))
+
+
+POSITION_BARRIERS = ("position_hocbf",)
+"""The shipped barriers whose value is a distance less the safety radius [m] (``cbf`` and the paper's ``aicbf``
+take the norm over the whole state, which mixes positions and velocities)."""
+
+
+def barrier_unit(name: str | None) -> str:
+    """The unit of the value of the shipped barrier ``name``: ``"m"`` for the position barriers, ``""`` where the
+    value mixes units (or the barrier is not a shipped one)."""
+    return "m" if name in POSITION_BARRIERS else ""

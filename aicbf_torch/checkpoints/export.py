@@ -147,9 +147,9 @@ def _onnx_export(rates: nn.Module, inputs: tuple[torch.Tensor, ...], out: Path) 
         raise ConfigError(f"could not write {out}: {exc.strerror or exc}; check the folder's permissions and the "
                           "free space") from exc
     except Exception as exc:  # noqa: BLE001 - the exporter raises many kinds; all mean "this network has no ONNX form"
-        if isinstance(exc.__cause__ or exc.__context__, OSError):
-            raise ConfigError(f"could not write {out}: {exc.__cause__ or exc.__context__}; check the folder's "
-                              "permissions and the free space") from exc
+        if isinstance(exc.__cause__, OSError):
+            raise ConfigError(f"could not write {out}: {exc.__cause__}; check the folder's permissions and the free "
+                              "space") from exc
         raise ConfigError(
             f"ONNX export of the observer's rates failed ({type(exc).__name__}: {_first_line(exc)}); an operator "
             "of this network has no ONNX form in this torch — use --format torch-export"

@@ -629,6 +629,7 @@ __all__ = [
     "FORMAT_VERSION",
     "CheckpointInfo",
     "architecture_mismatches",
+    "checkpoint_reference",
     "default_provenance",
     "estimate_bank_bytes",
     "git_commit",

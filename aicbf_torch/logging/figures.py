@@ -409,8 +409,10 @@ def fig9_barriers(record: SimulationRecord, scenario: int = 0, caption: str | No
     h_true = _np(record.h_true[:, scenario])
     fig = _new_figure((7.0, 5.6))
     axes = fig.subplots(2, 1, sharex=True)
-    # the position barriers are distances less the safety radius; the paper's AI-CBF's norm mixes units
-    unit = " [m]" if (record.meta or {}).get("barrier") in ("position_hocbf", "cbf") else ""
+    from ..barriers.library import barrier_unit
+
+    unit = barrier_unit((record.meta or {}).get("barrier"))
+    unit = f" [{unit}]" if unit else ""  # a distance for the position barriers; the full-state norms mix units
     for ax, h, label in (
         (axes[0], h_est, "controller barrier h_i (estimates and margin)"),
         (axes[1], h_true, "true barrier h_i (true states)"),

@@ -228,6 +228,7 @@ def run_montecarlo(
     chunk_size: int | None = None,
     record_every: int = 5,
     on_chunk: Callable[[Chunk, list[dict]], None] | None = None,
+    reports: bool = True,
 ) -> list[dict]:
     """Run ``family`` for every seed and mode; append rows to ``out_dir/results.jsonl``; return one row per
     (seed, mode), including rows a previous run of the same settings wrote there (resumed, not rerun).
@@ -245,6 +246,8 @@ def run_montecarlo(
         chunk_size: scenarios per batched run (default: the seeds split evenly over the workers,
             at most 250 per run).
         record_every: record decimation of each run (metrics use every step).
+        reports: on SIGTERM or SIGINT, write the reports of the rows finished so far into ``out_dir`` (a caller
+            that writes its own, as a closed-loop ablation does, turns it off).
     """
     from ..modes import split_mode
     from ..scenarios.families import require_family
@@ -311,7 +314,7 @@ def run_montecarlo(
         latest = latest_rows(read_results(store.path))  # one row per (seed, mode) of these settings
     rows = [row for key, row in latest.items() if key in wanted]
     if stopped is not None:
-        if rows:
+        if rows and reports:
             from .report import write_reports
 
             user = {k: v for k, v in overrides.items() if MONTECARLO_DEFAULTS.get(k, object()) != v}

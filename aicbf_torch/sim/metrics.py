@@ -190,6 +190,7 @@ class RunningMetrics:
                     margin_validity_full_state=float(self.margin_valid_full[b].mean() / self.steps),
                     **self._bound_summary(b, uses_margin),
                     observer_max_real_eig=self.max_real_eig[b].tolist(),
+                    unstable_observers=[names[i] for i, e in enumerate(self.max_real_eig[b].tolist()) if e > 0],
                     **self._estimate_summary(b),
                     goal_blocked_by=[names[i] for i in blocked_goals(cfgs[b], pos)],
                     time_to_goal=time_to_goal(record, b, cfg.goal_tolerance),

@@ -26,7 +26,7 @@ _LAZY: dict[str, str] = {
     "latest_rows": ".results",
     "read_rows": ".results",
     "rows_to_csv": ".results",
-    "BACKENDS": ".runner",
+    "BACKENDS": "..parallel",
     "RunTask": ".runner",
     "SweepOutcome": ".runner",
     "execute_run": ".runner",
@@ -34,6 +34,10 @@ _LAZY: dict[str, str] = {
     "run_sweep": ".runner",
     "time_to_converge": ".runner",
     "AXIS_KEYS": ".spec",
+    "MONTECARLO_KEYS": ".spec",
+    "MonteCarloSpec": ".spec",
+    "ranking": ".closed_loop",
+    "run_closed_loop_sweep": ".closed_loop",
     "RunSpec": ".spec",
     "Sweep": ".spec",
     "config_hash": ".spec",
@@ -45,17 +49,31 @@ _LAZY: dict[str, str] = {
 such as the command line's parser builder imports no torch)."""
 
 if TYPE_CHECKING:
+    from ..parallel import BACKENDS
     from .cli import add_ablate_command, cmd_ablate
+    from .closed_loop import ranking, run_closed_loop_sweep
     from .report import plot_axis, summary_markdown, write_reports
     from .results import VOLATILE_FIELDS, ResultStore, comparable_row, latest_rows, read_rows, rows_to_csv
-    from .runner import BACKENDS, RunTask, SweepOutcome, execute_run, run_metrics, run_sweep, time_to_converge
-    from .spec import AXIS_KEYS, RunSpec, Sweep, config_hash, dry_build, load_sweep, parse_sweep
+    from .runner import RunTask, SweepOutcome, execute_run, run_metrics, run_sweep, time_to_converge
+    from .spec import (
+        AXIS_KEYS,
+        MONTECARLO_KEYS,
+        MonteCarloSpec,
+        RunSpec,
+        Sweep,
+        config_hash,
+        dry_build,
+        load_sweep,
+        parse_sweep,
+    )
 
 __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 __all__ = [
     "AXIS_KEYS",
     "BACKENDS",
+    "MONTECARLO_KEYS",
+    "MonteCarloSpec",
     "VOLATILE_FIELDS",
     "ResultStore",
     "RunSpec",
@@ -72,8 +90,10 @@ __all__ = [
     "load_sweep",
     "parse_sweep",
     "plot_axis",
+    "ranking",
     "read_rows",
     "rows_to_csv",
+    "run_closed_loop_sweep",
     "run_metrics",
     "run_sweep",
     "summary_markdown",

@@ -11,6 +11,7 @@ hold the same sweep (resumed); a folder of another sweep or of something else is
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -76,9 +77,13 @@ def sweep_owner(sweep: Sweep) -> Owner:
         except (OSError, ValueError):
             pass
         if isinstance(described, dict):
-            if described.get("name") == sweep.name and described.get("scenario") == sweep.scenario:
+            mine = None if sweep.montecarlo is None else dataclasses.asdict(sweep.montecarlo)
+            if (described.get("name") == sweep.name and described.get("scenario") == sweep.scenario
+                    and described.get("montecarlo") == mine):
                 return None
-            return f"the sweep {described.get('name')!r} of scenario {described.get('scenario')!r} (sweep.json)"
+            kind = "closed-loop ablation" if described.get("montecarlo") else "sweep"
+            return (f"the {kind} {described.get('name')!r} of scenario {described.get('scenario')!r} with other "
+                    "settings (sweep.json)")
         foreign, rows = folder_rows(folder, SWEEP_FILES, "a sweep's")
         if foreign:
             return foreign
@@ -129,6 +134,8 @@ def cmd_ablate(args: argparse.Namespace) -> int:
             return _dry_run(sweep)
         if args.workers is not None and args.workers < 1:
             raise SweepError(f"--workers must be a positive integer, got {args.workers}")
+        if sweep.montecarlo is not None:
+            _refuse_plain_sweep_flags(args)
         check_unlocked(out)
         out = prepare_output_dir(out, overwrite=getattr(args, "overwrite", False), owner=sweep_owner(sweep))
         if sweep.montecarlo is not None:
@@ -156,6 +163,16 @@ def cmd_ablate(args: argparse.Namespace) -> int:
               "again to resume", file=sys.stderr)
         return 128 + outcome.interrupted
     return 1 if outcome.failed else 0
+
+
+def _refuse_plain_sweep_flags(args: argparse.Namespace) -> None:
+    """Refuse the flags a closed-loop ablation has no use for, before any folder is made."""
+    ignored = [flag for flag, given in (("--address", args.address), ("--checkpoints", args.checkpoints),
+                                         ("--no-tensorboard", args.no_tensorboard),
+                                         ("--retry-failed", args.retry_failed)) if given]
+    if ignored:
+        raise SweepError(f"{', '.join(ignored)} apply to a plain sweep, not to a closed-loop ablation (which writes no "
+                         "events or checkpoints, reruns nothing finished and runs Ray on a local instance); drop them")
 
 
 def _closed_loop(sweep: Sweep, out: Path, args: argparse.Namespace) -> int:

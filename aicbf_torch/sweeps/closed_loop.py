@@ -40,13 +40,13 @@ RANKING_FILES = ("ranking.md", "ranking.json", "ranking.png")
 """The reports a closed-loop ablation writes beside ``results.jsonl`` and ``sweep.json``."""
 
 
-def configuration_settings(sweep: Sweep, run: RunSpec) -> dict[str, Any]:
+def configuration_settings(run: RunSpec) -> dict[str, Any]:
     """The dotted settings of ``run``'s configuration for the Monte Carlo (``[base]`` and the axis values; the seed
     is the Monte Carlo's)."""
     return {k: v for k, v in run.overrides.items() if k != "seed"}
 
 
-def configuration_label(sweep: Sweep, run: RunSpec) -> str:
+def configuration_label(run: RunSpec) -> str:
     """``activation=sin, width=32``: the axis values of ``run`` (``base`` for a sweep without axes)."""
     params = {k: v for k, v in run.params.items() if k != "seed"}
     return ", ".join(f"{k}={v}" for k, v in params.items()) or "base"
@@ -61,9 +61,10 @@ def run_closed_loop_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int = 1
     Raises:
         ValueError: ``sweep`` has no ``[montecarlo]`` table (run it with :func:`~aicbf_torch.sweeps.run_sweep`).
         Interrupted: SIGTERM or SIGINT stopped it; the finished rows are kept and the ranking of what finished is
-            written, so the same call resumes.
+            written (marked partial), so the same call resumes.
+        AicbfError: a configuration could not run; the ranking of the finished ones is written first.
     """
-    from ..exceptions import Interrupted
+    from ..exceptions import AicbfError, Interrupted
     from ..montecarlo import run_montecarlo
 
     mc = sweep.montecarlo
@@ -76,18 +77,18 @@ def run_closed_loop_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int = 1
     results: list[tuple[str, dict[str, Any], list[dict]]] = []
     try:
         for i, run in enumerate(sweep.runs, 1):
-            label = configuration_label(sweep, run)
-            settings = configuration_settings(sweep, run)
+            label = configuration_label(run)
+            settings = configuration_settings(run)
             say(f"configuration {i}/{len(sweep.runs)} ({label}): {len(mc.seeds)} scenarios of {mc.family} in "
                 f"{', '.join(mc.modes)}")
             try:
                 rows = run_montecarlo(mc.family, mc.seeds, mc.modes, out, T=mc.T, overrides=settings,
-                                      workers=workers, backend=backend)
+                                      workers=workers, backend=backend, reports=False)
             except Interrupted as stop:
                 results.append((label, settings, list(stop.rows)))
                 raise
             results.append((label, settings, rows))
-    except Interrupted:
+    except (Interrupted, AicbfError):
         write_ranking(sweep, results, out)
         raise
     return write_ranking(sweep, results, out)
@@ -102,6 +103,7 @@ def _entry(label: str, settings: dict[str, Any], mode: str, rows: list[dict]) ->
     return {"configuration": label, "settings": settings, "mode": mode, "scenarios": a["scenarios"],
             "collisions": a["collisions"], "collision_rate": a["collision_rate"], "collision_ci95": a["collision_ci95"],
             "goal_rate": a["goal_rate"], "goal_ci95": a["goal_ci95"], "median_time_to_goal": a["median_time_to_goal"],
+            "bound_validity": a["bound_validity"], "bound_validity_min": a["bound_validity_min"],
             "median_velocity_rmse": a["median_velocity_rmse"],
             "median_acceleration_rmse": a["median_acceleration_rmse"],
             "implausible_input_steps": implausible,
@@ -131,12 +133,22 @@ def ranking(sweep: Sweep, results: list[tuple[str, dict[str, Any], list[dict]]])
     seeds = mc.seeds
     contiguous = len(seeds) > 1 and seeds == list(range(seeds[0], seeds[0] + len(seeds)))
     seed_text = f"{seeds[0]}:{seeds[-1] + 1}" if contiguous else ",".join(map(str, seeds))
+    complete = len(results) == len(sweep.runs) and all(e["scenarios"] == len(seeds) for e in entries) and \
+        len(entries) == len(sweep.runs) * len(mc.modes)
     return {"sweep": sweep.name, "family": mc.family, "seeds": seed_text, "modes": mc.modes, "T": mc.T,
-            "axes": sweep.axes, "base": sweep.base, "configurations": len(results), "entries": entries}
+            "axes": sweep.axes, "base": sweep.base, "configurations": len(sweep.runs), "complete": complete,
+            "entries": entries}
 
 
 def _pct(rate: float, ci: list[float]) -> str:
     return f"{100 * rate:.1f} % [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+
+
+def _validity(e: dict[str, Any]) -> str:
+    """The bound validity (of the bounds a mode's rows read) as ``mean (min)``, ``-`` where they read none."""
+    if e["bound_validity"] is None:
+        return "-"
+    return f"{100 * e['bound_validity']:.2f} % ({100 * e['bound_validity_min']:.2f} %)"
 
 
 def _num(v: Any, digits: int = 3) -> str:
@@ -145,21 +157,27 @@ def _num(v: Any, digits: int = 3) -> str:
 
 def ranking_markdown(doc: dict[str, Any], command: str) -> str:
     """The ranked table as markdown."""
+    partial = "" if doc["complete"] else (" (**partial**: stopped before every configuration ran every seed; run "
+                                          "the command again to finish)")
     lines = [f"### {doc['sweep']}: {doc['configurations']} configurations on {doc['family']}, seeds {doc['seeds']}, "
-             f"T = {doc['T']:g} s", "", f"`{command}`", "",
+             f"T = {doc['T']:g} s{partial}", "", f"`{command}`", "",
              "Shared settings: " + (", ".join(f"`{k} = {v}`" for k, v in doc["base"].items()) or "the family's") + ".",
              "",
-             "Ranked by collision rate, then goal rate, then median time to goal. Intervals: 95 % Wilson. RMSE: of "
+             "Ranked by collision rate, then goal rate, then median time to goal. Intervals: 95 % Wilson. Bound "
+             "validity: per scenario the least fraction of steps a bound the rows read held on the true states (the "
+             "margin for `aicbf`). RMSE: of "
              "the velocity and acceleration estimates the rows read, on the true states, median over the scenarios. "
              "Implausible: QP inputs beyond `controller.u_plausible` (scenario-steps, and the scenarios held by the "
              "brake for them). Compute: the seconds of simulation per scenario.", "",
-             "| rank | configuration | mode | collision rate [95% CI] | goal rate [95% CI] | median time to goal [s] "
-             "| velocity RMSE [m/s] | acceleration RMSE [m/s²] | implausible steps (held) | compute [s/scenario] |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| rank | configuration | mode | scenarios | collision rate [95% CI] | goal rate [95% CI] | median time "
+             "to goal [s] | bound validity: mean (min) | velocity RMSE [m/s] | acceleration RMSE [m/s²] | "
+             "implausible steps (held) | compute [s/scenario] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for e in doc["entries"]:
         lines.append(
-            f"| {e['rank']} | {e['configuration']} | {e['mode']} | {_pct(e['collision_rate'], e['collision_ci95'])} "
-            f"| {_pct(e['goal_rate'], e['goal_ci95'])} | {_num(e['median_time_to_goal'])} | "
+            f"| {e['rank']} | {e['configuration']} | {e['mode']} | {e['scenarios']} | "
+            f"{_pct(e['collision_rate'], e['collision_ci95'])} "
+            f"| {_pct(e['goal_rate'], e['goal_ci95'])} | {_num(e['median_time_to_goal'])} | {_validity(e)} | "
             f"{_num(e['median_velocity_rmse'])} | {_num(e['median_acceleration_rmse'])} | "
             f"{e['implausible_input_steps']} ({e['scenarios_held_by_fallback']}) | "
             f"{_num(e['compute_s_per_scenario'])} |")
@@ -200,10 +218,16 @@ def closed_loop_command(sweep: Sweep) -> str:
 
     source = Path(sweep.source) if sweep.source else None
     if source is None:
-        return f"aicbf ablate {sweep.name}.toml --out DIR"
-    shipped = shipped_file("sweeps", source.name)
-    name = source.stem if shipped is not None and source.exists() and shipped.samefile(source) else str(source)
-    return f"aicbf ablate {name} --out DIR --workers 2"
+        name = f"{sweep.name}.toml"
+    else:
+        shipped = shipped_file("sweeps", source.name)
+        name = source.stem if shipped is not None and source.exists() and shipped.samefile(source) else str(source)
+    mc = sweep.montecarlo
+    seeds = mc.seeds
+    contiguous = len(seeds) > 1 and seeds == list(range(seeds[0], seeds[0] + len(seeds)))
+    seed_text = f"{seeds[0]}:{seeds[-1] + 1}" if contiguous else ",".join(map(str, seeds))
+    return (f"aicbf ablate {name} --family {mc.family} --seeds {seed_text} --modes {','.join(mc.modes)} --out DIR "
+            "--workers 2")
 
 
 def write_ranking(sweep: Sweep, results: list[tuple[str, dict[str, Any], list[dict]]], out_dir: str | Path

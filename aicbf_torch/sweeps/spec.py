@@ -344,17 +344,33 @@ def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mappi
             "[montecarlo] for a closed-loop ablation over a family)"
         )
     settings = dict(_check_table(data.get("sweep"), "sweep", where))
+    base = dict(_check_table(data.get("base"), "base", where))
+    base.update(base_overrides or {})
     mc_table = dict(_check_table(data.get("montecarlo"), "montecarlo", where))
-    mc_table.update({k: v for k, v in (montecarlo or {}).items() if v is not None})
+    flags = {k: v for k, v in (montecarlo or {}).items() if v is not None}
     montecarlo = None
-    if mc_table:
+    if mc_table or flags:
+        if flags and not mc_table:
+            # a plain sweep judged over a family from the command line: the family's seeds and scenarios replace the
+            # file's, and a [base] duration becomes the Monte Carlo's
+            moved = [f"sweep.seeds = {settings.pop('seeds')}" if "seeds" in settings else "",
+                     f"sweep.scenario = {settings.pop('scenario')!r}" if "scenario" in settings else ""]
+            notes = [f"{' and '.join(m for m in moved if m)} give way to the family's scenarios"] if any(moved) else []
+            if "T" in base and "T" not in flags:
+                flags["T"] = base["T"]
+            if "T" in base:
+                notes.append(f"[base] T = {base.pop('T')} becomes the Monte Carlo's T")
+            if notes:
+                warnings.warn(f"{where}judged over the family {flags.get('family')!r}: {'; '.join(notes)}",
+                              stacklevel=2)
+        mc_table.update(flags)
         montecarlo = _montecarlo_spec(mc_table, where)
         if "seeds" in settings:
             raise SweepError(f"{where}sweep.seeds and montecarlo.seeds both give seeds; a closed-loop ablation runs "
                              "the family's seeds of [montecarlo]: remove sweep.seeds")
-        settings.setdefault("scenario", montecarlo.family)
-    base = dict(_check_table(data.get("base"), "base", where))
-    base.update(base_overrides or {})
+        if settings.setdefault("scenario", montecarlo.family) != montecarlo.family:
+            raise SweepError(f"{where}sweep.scenario = {settings['scenario']!r} but montecarlo.family = "
+                             f"{montecarlo.family!r}: a closed-loop ablation runs the family; remove sweep.scenario")
     raw_axes = _check_table(data.get("axes"), "axes", where)
     unknown = set(settings) - set(SWEEP_KEYS)
     if unknown:
@@ -440,11 +456,13 @@ def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mappi
         specs[name] = spec
 
     if montecarlo is not None:
-        reserved = sorted({"seed", "mode", "T", "record_every", "batch", "batch_jitter"}
-                          & ({*axes.values()} | set(base)))
+        from ..montecarlo.runner import RESERVED
+
+        reserved = sorted(set(RESERVED) & ({*axes.values()} | set(base)))
         if reserved:
             raise SweepError(f"{where}{', '.join(reserved)} set by [base] or [axes]: a closed-loop ablation sets "
-                             "them itself (the seeds, modes and T of [montecarlo])")
+                             "them itself (the seeds, modes and T of [montecarlo]; every mode runs, so drop a mode "
+                             "axis and list its values in montecarlo.modes or --modes)")
     seeds = settings.get("seeds")
     if "seed" in axes or any(d == "seed" for d in axes.values()):
         if seeds is not None:
@@ -561,14 +579,24 @@ def _montecarlo_spec(table: dict[str, Any], where: str) -> MonteCarloSpec:
         if not isinstance(family, str):
             raise SweepError(f"montecarlo.family = {family!r}; give a family name, e.g. \"random\"")
         require_family(family)
+        from ..scenarios.swarm import swarm_family_of
+
+        if swarm_family_of(family) is not None:
+            raise SweepError(f"montecarlo.family = {family!r} is a swarm family; closed-loop ablations run the "
+                             "single-agent families (random, random-N, maneuver, each also /full-output)")
         raw = table["seeds"]
+        bad_seeds = SweepError(f"montecarlo.seeds = {raw!r}; give \"A:B\" (A to B - 1) or distinct integers >= 0, "
+                               "e.g. \"0:200\"")
         if isinstance(raw, str):
-            seeds = parse_seeds(raw)
-        elif (isinstance(raw, list) and raw and all(isinstance(s, int) and not isinstance(s, bool) for s in raw)
-              and len(set(raw)) == len(raw)):
+            try:
+                seeds = parse_seeds(raw)
+            except AicbfError:
+                raise bad_seeds from None
+        elif (isinstance(raw, list) and raw and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
+                                                    for s in raw) and len(set(raw)) == len(raw)):
             seeds = list(raw)
         else:
-            raise SweepError(f"montecarlo.seeds = {raw!r}; give \"A:B\" or distinct integers, e.g. \"0:200\"")
+            raise bad_seeds
         modes = table["modes"]
         if isinstance(modes, str):
             modes = [m.strip() for m in modes.split(",") if m.strip()]
