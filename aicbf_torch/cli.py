@@ -20,9 +20,15 @@ if TYPE_CHECKING:
     from .scenarios.config import ScenarioConfig
 
 
+ERROR_CHARS = 2000
+"""The longest error line the command line prints (a value echoed in a message is cut, not a megabyte long)."""
+
+
 def report_error(problem: BaseException | str) -> int:
     """Print ``aicbf: error: <problem>`` as one line on stderr (argparse's style) and return the exit code 2."""
     text = " ".join(str(problem).split())
+    if len(text) > ERROR_CHARS:
+        text = f"{text[:ERROR_CHARS]}... ({len(text) - ERROR_CHARS} more characters cut)"
     print(f"aicbf: error: {text}", file=sys.stderr)
     return 2
 
@@ -351,7 +357,7 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     from .montecarlo import default_T, parse_seeds
 
     seeds = parse_seeds(args.seeds)
-    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    modes = list(dict.fromkeys(m.strip() for m in args.modes.split(",") if m.strip()))  # each mode once
     overrides = _parse_sets(args.set or [])
     if args.device is not None:
         overrides["device"] = args.device
@@ -467,6 +473,12 @@ def _montecarlo_preflight(args: argparse.Namespace, seeds: list[int], modes: lis
 
     if not modes:
         raise ConfigError(f"--modes {args.modes!r} names no mode; valid modes: {', '.join(MODES)}")
+    if args.backend == "ray":
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            raise ConfigError("--backend ray needs Ray, which is not installed: pip install 'aicbf-torch[ray]' (or run "
+                              "with --backend local)")
     for m in modes:
         split_mode(m)
     if args.workers is None or isinstance(args.workers, bool) or args.workers < 1:

@@ -78,9 +78,13 @@ def print_swarm_summary(summary: dict) -> None:
 
 def cmd_run_swarm(args, cfg: SwarmConfig) -> int:
     """``aicbf run`` of a swarm scenario (the command line's ``args``; ``cfg`` built from them)."""
+    from .exceptions import ConfigError
     from .outputs import prepare_output_dir
     from .resources import check_device
 
+    if getattr(args, "observer_checkpoint", None) is not None:
+        raise ConfigError(f"--observer-checkpoint warm-starts the observers of a single-agent scenario; the swarm "
+                          f"{cfg.name} builds each agent's observers of the others itself: drop the option")
     check_device(cfg)
     default = Path("runs") / args.scenario.replace("/", "_") / cfg.mode
     out = prepare_output_dir(default if args.out is None else args.out, overwrite=args.overwrite)

@@ -391,3 +391,73 @@ def test_ablate_refuses_zero_workers_before_touching_the_folder(tmp_path, capsys
                  "--overwrite"]) == 2
     assert "--workers" in one_error_line(capsys)
     assert (out / "sweep.json").exists()
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["config", "random-100"], "holds at most 60 external UAVs"),
+    (["run", "maneuver-61", "--T", "0.1"], "maneuver-N with N <= 60"),
+    (["montecarlo", "random-99999999", "--seeds", "0:2"], "holds at most 60"),
+    (["montecarlo", "random", "--seeds", "0:1000000000"], "asks for 1000000000 scenarios"),
+])
+def test_impossible_sizes_are_refused_at_once_before_any_folder(tmp_path, capsys, argv, named):
+    out = tmp_path / "out"
+    assert main([*argv, *(["--out", str(out)] if argv[0] != "config" else [])]) == 2
+    assert named in one_error_line(capsys)
+    assert not out.exists()
+
+
+def test_the_placement_of_the_largest_random_scenario_is_bounded_and_seeded():
+    from aicbf_torch.scenarios.library import MAX_RANDOM_AGENTS
+
+    for seed in range(5):
+        cfg = get_scenario(f"random-{MAX_RANDOM_AGENTS}", seed=seed)
+        starts = [z[:2] for z in cfg.external.z0]
+        assert len(starts) == MAX_RANDOM_AGENTS
+        assert min(((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2) ** 0.5
+                   for i, a in enumerate(starts) for b in starts[:i]) > 0.6
+
+
+def test_more_local_workers_than_cores_run_as_many_as_cores_and_say_so(tmp_path):
+    from aicbf_torch.montecarlo import run_montecarlo
+
+    cores = os.cpu_count() or 1
+    with pytest.warns(UserWarning, match=f"more than this machine's {cores} cores"):
+        rows = run_montecarlo("random-2", [0], ["none"], tmp_path / "mc", T=0.05, workers=cores + 998)
+    assert len(rows) == 1
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["montecarlo", "swarm-circle-1", "--seeds", "0:2"], "a swarm needs at least 2 controlled UAVs"),
+    (["run", "swarm-circle-2", "--T", "0.05", "--observer-checkpoint", "paper"], "drop the option"),
+])
+def test_swarm_options_that_cannot_work_are_refused_before_any_folder(tmp_path, capsys, argv, named):
+    out = tmp_path / "out"
+    assert main([*argv, "--out", str(out)]) == 2
+    assert named in one_error_line(capsys)
+    assert not out.exists()
+
+
+def test_the_ray_backend_without_ray_is_refused_before_any_folder(tmp_path, capsys, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
+    out = tmp_path / "out"
+    assert main(["montecarlo", "random-2", "--seeds", "0:2", "--backend", "ray", "--out", str(out)]) == 2
+    assert "pip install 'aicbf-torch[ray]'" in one_error_line(capsys)
+    assert not out.exists()
+
+
+def test_a_long_value_is_cut_in_the_error_line(capsys):
+    from aicbf_torch.cli import ERROR_CHARS
+
+    assert main(["config", "paper", "--set", "x0=[" + ",".join(["1.0"] * 200_000) + "]"]) == 2
+    line = one_error_line(capsys)
+    assert len(line) < ERROR_CHARS + 100 and "more characters cut" in line
+
+
+def test_a_mode_named_twice_runs_once(tmp_path, capsys):
+    assert main(["montecarlo", "random-2", "--seeds", "0:1", "--modes", "none,none", "--T", "0.05", "--out",
+                 str(tmp_path / "mc"), "--quiet"]) == 0
+    rows = [json.loads(line) for line in (tmp_path / "mc" / "results.jsonl").read_text().splitlines()]
+    assert [r["mode"] for r in rows] == ["none"]

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -51,20 +52,31 @@ class Chunk:
     record_every: int
 
 
+MAX_SEEDS = 1_000_000
+"""The most seeds one Monte Carlo takes (a million scenarios is days of compute on any machine)."""
+
+
 def parse_seeds(text: str) -> list[int]:
-    """``"A:B"`` (A to B-1), ``"A-B"`` (A to B inclusive) or ``"1,5,9"`` -> seeds."""
+    """``"A:B"`` (A to B-1), ``"A-B"`` (A to B inclusive) or ``"1,5,9"`` -> seeds (at most :data:`MAX_SEEDS`)."""
     text = text.strip()
+
+    bounds = None
     try:
         if ":" in text:
             a, b = (int(v) for v in text.split(":", 1))
-            seeds = list(range(a, b))
+            bounds = (a, b)
         elif "-" in text and not text.startswith("-"):
             a, b = (int(v) for v in text.split("-", 1))
-            seeds = list(range(a, b + 1))
+            bounds = (a, b + 1)
         else:
             seeds = [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise ConfigError(f"--seeds takes A:B (A to B-1), A-B or a comma list of integers, got {text!r}") from None
+    if bounds is not None:
+        if bounds[1] - bounds[0] > MAX_SEEDS:
+            raise ConfigError(f"--seeds {text!r} asks for {bounds[1] - bounds[0]} scenarios; a Monte Carlo takes at "
+                              f"most {MAX_SEEDS}: run the range in parts")
+        seeds = list(range(*bounds))
     if not seeds or any(s < 0 for s in seeds):
         raise ConfigError(f"--seeds {text!r} gives no seeds or a negative one; e.g. --seeds 0:500")
     return seeds
@@ -269,6 +281,11 @@ def run_montecarlo(
         raise ConfigError(f"backend {backend!r} is unknown; valid: {', '.join(BACKENDS)}")
     if int(workers) != workers or workers < 1:
         raise ConfigError(f"workers must be a positive integer, got {workers!r}")
+    cores = os.cpu_count() or 1
+    if backend == "local" and workers > cores:
+        warnings.warn(f"workers = {workers} is more than this machine's {cores} cores; running {cores} (each worker "
+                      "holds a batch of scenarios in memory and more would only compete for the cores)", stacklevel=2)
+        workers = cores
     if T is None:
         T = default_T(family)
     if not (isinstance(T, (int, float)) and math.isfinite(T) and T > 0):

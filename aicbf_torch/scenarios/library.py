@@ -105,6 +105,11 @@ MIN_GOAL_CLEARANCE = 1.5
 """Every external goal of the random families lies at least this far [m] from the local destination, so
 no external UAV parks where the local one must arrive."""
 ARENA_LOW, ARENA_HIGH = [8.0, 3.0], [14.0, 10.0]
+MAX_RANDOM_AGENTS = 60
+"""The most external UAVs a ``random-N`` or ``maneuver-N`` scenario places: random sequential placement 0.6 m apart
+in the arena jams near 85 agents; up to 60 every seed tried places them in under a thousand draws."""
+MAX_PLACEMENT_DRAWS = 100_000
+"""The random draws a scenario's placement may take before it is refused (every placement loop is bounded)."""
 
 
 def random_scenario(n_agents: int = 4, seed: int = 0, full_output: bool = False,
@@ -119,6 +124,11 @@ def random_scenario(n_agents: int = 4, seed: int = 0, full_output: bool = False,
     """
     if int(n_agents) != n_agents or n_agents < 1:
         raise ConfigError(f"n_agents must be a positive integer, got {n_agents!r}")
+    if n_agents > MAX_RANDOM_AGENTS:
+        family = "maneuver" if maneuver else "random"
+        raise ConfigError(f"{family}-{n_agents}: the arena ({ARENA_HIGH[0] - ARENA_LOW[0]:g} x "
+                          f"{ARENA_HIGH[1] - ARENA_LOW[1]:g} m) holds at most {MAX_RANDOM_AGENTS} external UAVs "
+                          f"placed 0.6 m apart at random; use {family}-N with N <= {MAX_RANDOM_AGENTS}")
     if int(seed) != seed or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng(int(seed))
@@ -130,12 +140,18 @@ def random_scenario(n_agents: int = 4, seed: int = 0, full_output: bool = False,
     cfg.seed = int(seed)
     starts, goals = [], []
     local_start, local_goal = np.array(cfg.x0[:2]), np.array(cfg.x_goal[:2])
+    draws = 0
     while len(starts) < n_agents:
+        draws += 1
+        if draws > MAX_PLACEMENT_DRAWS:
+            raise ConfigError(f"could place only {len(starts)} of {n_agents} external UAVs 0.6 m apart in "
+                              f"{MAX_PLACEMENT_DRAWS} random draws (seed {seed}); use fewer agents")
         s = rng.uniform(ARENA_LOW, ARENA_HIGH)
         if np.linalg.norm(s - local_start) > 1.2 and all(np.linalg.norm(s - np.array(o[:2])) > 0.6 for o in starts):
             starts.append([float(s[0]), float(s[1]), 0.0, 0.0])
             g = rng.uniform(ARENA_LOW, ARENA_HIGH)
-            while np.linalg.norm(g - local_goal) < MIN_GOAL_CLEARANCE:
+            while np.linalg.norm(g - local_goal) < MIN_GOAL_CLEARANCE and draws <= MAX_PLACEMENT_DRAWS:
+                draws += 1
                 g = rng.uniform(ARENA_LOW, ARENA_HIGH)
             goals.append([float(g[0]), float(g[1])])
     cfg.external = ExternalConfig(

@@ -234,6 +234,9 @@ def swarm_scenario(family: str, m: int, seed: int = 0, full_output: bool = False
         raise ConfigError(f"swarm family {family!r} is unknown; valid: {', '.join(SWARM_FAMILIES)}")
     if int(m) != m or m < 1:
         raise ConfigError(f"the number of agents must be a positive integer, got {m!r}")
+    if m < 2:
+        raise ConfigError(f"{family}-{m}: a swarm needs at least 2 controlled UAVs (each observes the others); for one "
+                          "UAV among external agents use random-N or maneuver-N")
     if isinstance(seed, bool) or int(seed) != seed or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng(int(seed))
