@@ -355,10 +355,11 @@ def cmd_claims(args: argparse.Namespace) -> int:
 
 def cmd_montecarlo(args: argparse.Namespace) -> int:
     from .montecarlo import default_T, parse_seeds
+    from .montecarlo.runner import coerce_overrides
 
     seeds = parse_seeds(args.seeds)
     modes = list(dict.fromkeys(m.strip() for m in args.modes.split(",") if m.strip()))  # each mode once
-    overrides = _parse_sets(args.set or [])
+    overrides = coerce_overrides(args.family, _parse_sets(args.set or []))  # law.alpha=2 and =2.0 are one run
     if args.device is not None:
         overrides["device"] = args.device
     if args.T is None:

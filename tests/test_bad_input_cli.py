@@ -461,3 +461,12 @@ def test_a_mode_named_twice_runs_once(tmp_path, capsys):
                  str(tmp_path / "mc"), "--quiet"]) == 0
     rows = [json.loads(line) for line in (tmp_path / "mc" / "results.jsonl").read_text().splitlines()]
     assert [r["mode"] for r in rows] == ["none"]
+
+
+def test_a_montecarlo_resumed_with_another_spelling_of_the_same_value_resumes(tmp_path, capsys):
+    out = tmp_path / "mc"
+    base = ["montecarlo", "random-2", "--seeds", "0:1", "--modes", "none", "--T", "0.05", "--out", str(out), "--quiet"]
+    assert main([*base, "--set", "law.alpha=2"]) == 0
+    before = (out / "results.jsonl").read_bytes()
+    assert main([*base, "--set", "law.alpha=2.0"]) == 0, capsys.readouterr().err
+    assert (out / "results.jsonl").read_bytes() == before  # the same run: nothing ran again

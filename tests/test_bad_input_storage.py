@@ -22,7 +22,7 @@ import torch
 from aicbf_torch.atomic import STALE_AFTER_S, atomic_write_bytes, temp_name, temp_target
 from aicbf_torch.checkpoints import load_observer, read_checkpoint_info, read_container, save_observer
 from aicbf_torch.checkpoints.format import available_memory_bytes, metadata_digest
-from aicbf_torch.exceptions import CheckpointError, ConfigError, Interrupted
+from aicbf_torch.exceptions import CheckpointError, ConfigError, Interrupted, SweepError
 from aicbf_torch.laws import LawConfig
 from aicbf_torch.observers import POSITIONS_C, ObserverConfig
 from aicbf_torch.sweeps import ResultStore, parse_sweep, read_rows, run_sweep
@@ -612,3 +612,37 @@ def test_interrupted_is_no_exception_and_exits_128_plus_signal():
     assert stop.code == 143 and stop.signum == signal.SIGTERM and stop.rows == [{"run_id": "a"}]
     assert "resume" in str(stop)
     assert math.isfinite(float(stop.code))
+
+
+@pytest.mark.parametrize("make, kind", [
+    (lambda folder: (folder / "results.jsonl").symlink_to("/dev/zero"), "a character device"),
+    (lambda folder: os.mkfifo(folder / "results.jsonl"), "a pipe"),
+])
+def test_a_result_file_that_is_no_regular_file_is_refused_at_once(tmp_path, make, kind):
+    folder = tmp_path / "runs"
+    folder.mkdir()
+    if kind == "a character device" and not Path("/dev/zero").exists():
+        pytest.skip("no /dev/zero here")
+    make(folder)
+    with pytest.raises(SweepError, match=kind):
+        read_rows(folder / "results.jsonl")
+    with pytest.raises(SweepError, match=kind):
+        ResultStore(folder).open()
+
+
+def test_montecarlo_rows_with_nan_or_infinite_metrics_are_skipped_with_a_warning(tmp_path):
+    from aicbf_torch.montecarlo import run_montecarlo
+    from aicbf_torch.montecarlo.runner import montecarlo_row_problem
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rows = run_montecarlo("random-2", [0], ["none"], tmp_path / "mc", T=0.05)
+    good = json.loads((tmp_path / "mc" / "results.jsonl").read_text().splitlines()[0])
+    assert montecarlo_row_problem(good) is None and rows
+    for bad in ("NaN", "-Infinity"):
+        text = json.dumps(good).replace('"goal_error": ' + json.dumps(good["metrics"]["goal_error"]),
+                                        f'"goal_error": {bad}')
+        assert "holds NaN or Infinity" in montecarlo_row_problem(json.loads(text))
+    nested = json.loads(json.dumps(good))
+    nested["metrics"]["est_error_rms"]["position"][1] = float("nan")
+    assert "'est_error_rms.position[1]'" in montecarlo_row_problem(nested)

@@ -82,6 +82,26 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+def coerce_overrides(family: str, overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """``overrides`` with every value coerced to its setting's declared type (``law.alpha = 2`` is ``2.0``), so
+    that the same settings, however they were spelt, give the same run ids. A key the family's scenarios do not
+    have is left for the scenario builder to refuse, naming it."""
+    from ..exceptions import AicbfError
+    from ..scenarios import get_scenario
+
+    try:
+        cfg = get_scenario(family)
+    except AicbfError:
+        return dict(overrides)
+    out = {}
+    for key, value in overrides.items():
+        try:
+            out[key] = cfg.coerced(key, value)
+        except AicbfError:
+            out[key] = value
+    return out
+
+
 def run_chunk(chunk: Chunk) -> list[dict]:
     """Run one chunk (in any process) and return its result rows: the single-agent simulator, or the swarm
     simulator with the swarm row keys for a swarm family."""
@@ -179,10 +199,30 @@ def montecarlo_row_problem(row: Any) -> str | None:
         value = metrics[key]
         if (isinstance(value, bool) and bool not in types) or not isinstance(value, types):
             return f"its metric {key!r} is {json.dumps(value, default=str)[:40]}, of the wrong type"
+    bad = _non_finite(metrics)
+    if bad is not None:
+        return f"its metric {bad!r} holds NaN or Infinity, which the toolkit never writes (it writes null)"
     for number, cause in enumerate(metrics["collision_causes"]):
         problem = _cause_problem(cause)
         if problem is not None:
             return f"its collision cause {number} {problem}"
+    return None
+
+
+def _non_finite(value: Any, where: str = "") -> str | None:
+    """The dotted path of the first NaN or infinite number in ``value`` (nested objects and lists), or None."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return where or "value"
+    if isinstance(value, Mapping):
+        items = ((f"{where}.{k}" if where else str(k), v) for k, v in value.items())
+    elif isinstance(value, list):
+        items = ((f"{where}[{i}]", v) for i, v in enumerate(value))
+    else:
+        return None
+    for path, item in items:
+        found = _non_finite(item, path)
+        if found is not None:
+            return found
     return None
 
 
@@ -295,7 +335,7 @@ def run_montecarlo(
         raise ConfigError(f"setting(s) {reserved} are set by the Monte Carlo itself; use --seeds, --modes and --T")
     if chunk_size is not None and (isinstance(chunk_size, bool) or int(chunk_size) != chunk_size or chunk_size < 1):
         raise ConfigError(f"chunk_size must be a positive integer, got {chunk_size!r}")
-    overrides = {**MONTECARLO_DEFAULTS, **(overrides or {})}
+    overrides = coerce_overrides(family, {**MONTECARLO_DEFAULTS, **(overrides or {})})
     from ..scenarios import get_scenario
 
     get_scenario(family, seed=int(seeds[0]), mode=split_mode(modes[0])[0], T=T, **overrides)  # refuse bad settings

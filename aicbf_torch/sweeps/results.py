@@ -133,6 +133,7 @@ def read_rows(path: str | Path, repair: bool = False, check: RowCheck | None = r
         path = path / RESULTS_NAME
     if not path.exists():
         return []
+    _require_regular_file(path)
     data = path.read_bytes()
     rows: list[dict[str, Any]] = []
     lines = data.split(b"\n")
@@ -174,6 +175,18 @@ def latest_rows(rows: Iterable[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _require_regular_file(path: Path) -> None:
+    """Refuse a result file that is no regular file (a FIFO would block, ``/dev/zero`` never ends)."""
+    import stat
+
+    mode = path.stat().st_mode  # follows a symlink to what it names
+    if not stat.S_ISREG(mode):
+        kind = ("a character device" if stat.S_ISCHR(mode) else "a block device" if stat.S_ISBLK(mode)
+                else "a pipe" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "not a file")
+        raise SweepError(f"{path} is {kind}, not a regular file; results are read from and appended to a regular "
+                         f"{RESULTS_NAME}: remove it, or give another --out")
+
+
 class ResultStore:
     """Appends rows to ``DIR/results.jsonl``: one ``write`` per line, then flush and ``fsync``.
 
@@ -196,8 +209,12 @@ class ResultStore:
         """
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self._lock()
-        rows = read_rows(self.path, repair=True, check=self.check)
-        self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            rows = read_rows(self.path, repair=True, check=self.check)
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        except BaseException:
+            self.close()  # a store that cannot be read leaves no lock behind
+            raise
         return rows
 
     def _lock(self) -> None:
