@@ -24,6 +24,19 @@ STALE_AFTER_S = 3600.0
 _TAG = "atomic"
 
 
+def file_kind(mode: int) -> str:
+    """What an ``os.stat`` mode names, for messages: ``"a regular file"``, ``"a directory"``, ``"a character
+    device"``, ``"a block device"``, ``"a pipe"``, ``"a socket"`` or ``"not a file"``."""
+    import stat
+
+    for test, kind in ((stat.S_ISREG, "a regular file"), (stat.S_ISDIR, "a directory"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISFIFO, "a pipe"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return kind
+    return "not a file"
+
+
 def _host_tag() -> str:
     """A short stable tag of this machine, so pids are only compared on the host that wrote them."""
     return hashlib.sha256(socket.gethostname().encode("utf-8", "replace")).hexdigest()[:8]

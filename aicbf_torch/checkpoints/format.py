@@ -29,7 +29,7 @@ import torch
 from safetensors.torch import load as _st_load
 from safetensors.torch import save as _st_save
 
-from ..atomic import atomic_write_bytes
+from ..atomic import atomic_write_bytes, file_kind
 from ..exceptions import CheckpointError
 
 FORMAT_NAME = "aicbf-torch/observer"
@@ -270,8 +270,7 @@ def _require_regular(name: str, mode: int, what: str) -> None:
     if stat.S_ISDIR(mode):
         raise CheckpointError(f"{what} path {name!r} is a directory; give the .safetensors file")
     if not stat.S_ISREG(mode):
-        kind = ("a character device" if stat.S_ISCHR(mode) else "a block device" if stat.S_ISBLK(mode)
-                else "a pipe" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "not a file")
+        kind = file_kind(mode)
         raise CheckpointError(
             f"{what} {name!r} is {kind}, not a regular file; only regular .safetensors files are read — give the "
             "path of a checkpoint file"

@@ -26,7 +26,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from ..atomic import atomic_write_bytes
+from ..atomic import atomic_write_bytes, file_kind
 from ..exceptions import SweepError
 from ..jsonsafe import json_clean
 
@@ -177,12 +177,8 @@ def latest_rows(rows: Iterable[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
 
 def _require_regular_file(path: Path) -> None:
     """Refuse a result file that is no regular file (a FIFO would block, ``/dev/zero`` never ends)."""
-    import stat
-
-    mode = path.stat().st_mode  # follows a symlink to what it names
-    if not stat.S_ISREG(mode):
-        kind = ("a character device" if stat.S_ISCHR(mode) else "a block device" if stat.S_ISBLK(mode)
-                else "a pipe" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "not a file")
+    kind = file_kind(path.stat().st_mode)  # follows a symlink to what it names
+    if kind != "a regular file":
         raise SweepError(f"{path} is {kind}, not a regular file; results are read from and appended to a regular "
                          f"{RESULTS_NAME}: remove it, or give another --out")
 
