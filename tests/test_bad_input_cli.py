@@ -394,9 +394,9 @@ def test_ablate_refuses_zero_workers_before_touching_the_folder(tmp_path, capsys
 
 
 @pytest.mark.parametrize("argv, named", [
-    (["config", "random-100"], "holds at most 60 external UAVs"),
-    (["run", "maneuver-61", "--T", "0.1"], "maneuver-N with N <= 60"),
-    (["montecarlo", "random-99999999", "--seeds", "0:2"], "holds at most 60"),
+    (["config", "random-100"], "holds at most 70 external UAVs"),
+    (["run", "maneuver-71", "--T", "0.1"], "maneuver-N with N <= 70"),
+    (["montecarlo", "random-99999999", "--seeds", "0:2"], "holds at most 70"),
     (["montecarlo", "random", "--seeds", "0:1000000000"], "asks for 1000000000 scenarios"),
 ])
 def test_impossible_sizes_are_refused_at_once_before_any_folder(tmp_path, capsys, argv, named):

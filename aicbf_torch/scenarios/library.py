@@ -105,9 +105,9 @@ MIN_GOAL_CLEARANCE = 1.5
 """Every external goal of the random families lies at least this far [m] from the local destination, so
 no external UAV parks where the local one must arrive."""
 ARENA_LOW, ARENA_HIGH = [8.0, 3.0], [14.0, 10.0]
-MAX_RANDOM_AGENTS = 60
+MAX_RANDOM_AGENTS = 70
 """The most external UAVs a ``random-N`` or ``maneuver-N`` scenario places: random sequential placement 0.6 m apart
-in the arena jams near 85 agents; up to 60 every seed tried places them in under a thousand draws."""
+in the arena jams near 85 agents; up to 70 every seed tried (0 to 39) places them within 2000 draws."""
 MAX_PLACEMENT_DRAWS = 100_000
 """The random draws a scenario's placement may take before it is refused (every placement loop is bounded)."""
 
