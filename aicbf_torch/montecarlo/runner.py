@@ -86,7 +86,6 @@ def coerce_overrides(family: str, overrides: Mapping[str, Any]) -> dict[str, Any
     """``overrides`` with every value coerced to its setting's declared type (``law.alpha = 2`` is ``2.0``), so
     that the same settings, however they were spelt, give the same run ids. A key the family's scenarios do not
     have is left for the scenario builder to refuse, naming it."""
-    from ..exceptions import AicbfError
     from ..scenarios import get_scenario
 
     try:
@@ -381,12 +380,16 @@ def run_montecarlo(
     return rows
 
 
+def seeds_text(seeds: Sequence[int]) -> str:
+    """``seeds`` as ``--seeds`` takes them: ``"A:B"`` for a contiguous range, else a comma list."""
+    contiguous = len(seeds) > 1 and list(seeds) == list(range(seeds[0], seeds[0] + len(seeds)))
+    return f"{seeds[0]}:{seeds[-1] + 1}" if contiguous else ",".join(map(str, seeds))
+
+
 def _command(family: str, seeds: Sequence[int], modes: Sequence[str], T: float, overrides: Mapping[str, Any]) -> str:
     """The ``aicbf montecarlo`` command line that runs (and resumes) these settings."""
-    contiguous = len(seeds) > 1 and list(seeds) == list(range(seeds[0], seeds[0] + len(seeds)))
-    seed_text = f"{seeds[0]}:{seeds[-1] + 1}" if contiguous else ",".join(map(str, seeds))
     sets = "".join(f" --set {k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in overrides.items())
-    return f"aicbf montecarlo {family} --seeds {seed_text} --modes {','.join(modes)} --T {T:g}{sets}"
+    return f"aicbf montecarlo {family} --seeds {seeds_text(seeds)} --modes {','.join(modes)} --T {T:g}{sets}"
 
 
 def _run_local(chunks: list[Chunk], workers: int, record: Callable[[Chunk, list[dict]], None]) -> None:

@@ -130,12 +130,11 @@ def ranking(sweep: Sweep, results: list[tuple[str, dict[str, Any], list[dict]]])
     entries.sort(key=_rank_key)
     for rank, e in enumerate(entries, 1):
         e["rank"] = rank
-    seeds = mc.seeds
-    contiguous = len(seeds) > 1 and seeds == list(range(seeds[0], seeds[0] + len(seeds)))
-    seed_text = f"{seeds[0]}:{seeds[-1] + 1}" if contiguous else ",".join(map(str, seeds))
-    complete = len(results) == len(sweep.runs) and all(e["scenarios"] == len(seeds) for e in entries) and \
+    from ..montecarlo.runner import seeds_text
+
+    complete = len(results) == len(sweep.runs) and all(e["scenarios"] == len(mc.seeds) for e in entries) and \
         len(entries) == len(sweep.runs) * len(mc.modes)
-    return {"sweep": sweep.name, "family": mc.family, "seeds": seed_text, "modes": mc.modes, "T": mc.T,
+    return {"sweep": sweep.name, "family": mc.family, "seeds": seeds_text(mc.seeds), "modes": mc.modes, "T": mc.T,
             "axes": sweep.axes, "base": sweep.base, "configurations": len(sweep.runs), "complete": complete,
             "entries": entries}
 
@@ -222,12 +221,11 @@ def closed_loop_command(sweep: Sweep) -> str:
     else:
         shipped = shipped_file("sweeps", source.name)
         name = source.stem if shipped is not None and source.exists() and shipped.samefile(source) else str(source)
+    from ..montecarlo.runner import seeds_text
+
     mc = sweep.montecarlo
-    seeds = mc.seeds
-    contiguous = len(seeds) > 1 and seeds == list(range(seeds[0], seeds[0] + len(seeds)))
-    seed_text = f"{seeds[0]}:{seeds[-1] + 1}" if contiguous else ",".join(map(str, seeds))
-    return (f"aicbf ablate {name} --family {mc.family} --seeds {seed_text} --modes {','.join(mc.modes)} --out DIR "
-            "--workers 2")
+    return (f"aicbf ablate {name} --family {mc.family} --seeds {seeds_text(mc.seeds)} --modes {','.join(mc.modes)} "
+            "--out DIR --workers 2")
 
 
 def write_ranking(sweep: Sweep, results: list[tuple[str, dict[str, Any], list[dict]]], out_dir: str | Path
