@@ -10,7 +10,7 @@ import signal
 import sys
 import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NoReturn
 
 from .exceptions import AicbfError, ConfigError
 from .modes import MODES, ROBUST_MODES
@@ -254,7 +254,8 @@ def _check_flush(args: argparse.Namespace) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from .experiment import run_experiment
-    from .resources import check_resources
+    from .incomplete import prepare_run_dir, run_key, run_until_done
+    from .resources import check_free_space, check_resources, estimate_output_bytes
     from .scenarios.swarm import SwarmConfig
 
     _check_flush(args)
@@ -270,15 +271,20 @@ def cmd_run(args: argparse.Namespace) -> int:
             and not any(item.split("=", 1)[0].strip() == "robust.compare_estimators" for item in args.set or [])):
         cfg = cfg.with_overrides({"robust.compare_estimators": True})  # fig_sensor shows every estimator
     check_resources(cfg)
-    out = prepare_output_dir(_default_out(args.scenario, cfg.mode) if args.out is None else args.out,
-                             overwrite=args.overwrite)
+    key = run_key("run", {"config": cfg.to_dict(), "checkpoint": args.observer_checkpoint,
+                          "outputs": [args.no_figures, args.no_tensorboard]})
+    out = prepare_run_dir(_default_out(args.scenario, cfg.mode) if args.out is None else args.out, key,
+                          overwrite=args.overwrite)
     bank = None
     if args.observer_checkpoint is not None:
         from .training import warm_start_bank
 
         bank = warm_start_bank(cfg, args.observer_checkpoint)
-    result = run_experiment(cfg, out, bank=bank, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
-                            progress=not args.quiet, flush_every=args.tb_flush_every, report=_stage_printer(args))
+    check_free_space(out, estimate_output_bytes(cfg, figures=not args.no_figures, tensorboard=not args.no_tensorboard))
+    with run_until_done(out, key, f"aicbf run {args.scenario}"):
+        result = run_experiment(cfg, out, bank=bank, figures=not args.no_figures,
+                                tensorboard=not args.no_tensorboard, progress=not args.quiet,
+                                flush_every=args.tb_flush_every, report=_stage_printer(args))
     summaries = getattr(result, "summaries", None) or [result.summary]
     if len(summaries) > 1:
         print(batch_table(summaries))
@@ -296,7 +302,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from .experiment import compare_modes
-    from .resources import check_resources
+    from .incomplete import prepare_run_dir, run_key, run_until_done
+    from .resources import check_free_space, check_resources, estimate_output_bytes
     from .scenarios.swarm import SwarmConfig
 
     _check_flush(args)
@@ -306,10 +313,18 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
         return cmd_compare_swarm(args, cfg)
     check_resources(cfg)
-    out = prepare_output_dir(_default_out(args.scenario, "compare") if args.out is None else args.out,
-                             overwrite=args.overwrite)
-    results = compare_modes(cfg, out, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
-                            progress=not args.quiet, flush_every=args.tb_flush_every, report=_stage_printer(args))
+    key = run_key("compare", {"config": cfg.to_dict(), "outputs": [args.no_figures, args.no_tensorboard]})
+    out = prepare_run_dir(_default_out(args.scenario, "compare") if args.out is None else args.out, key,
+                          overwrite=args.overwrite)
+    from .experiment import COMPARE_MODES
+
+    check_free_space(out, len(COMPARE_MODES) * estimate_output_bytes(cfg, figures=not args.no_figures,
+                                                                     tensorboard=not args.no_tensorboard),
+                     what="the comparison")
+    with run_until_done(out, key, f"aicbf compare {args.scenario}"):
+        results = compare_modes(cfg, out, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
+                                progress=not args.quiet, flush_every=args.tb_flush_every,
+                                report=_stage_printer(args))
     _print_compile(cfg)
     for mode, result in results.items():
         s = result.summary
@@ -560,8 +575,45 @@ SET_HELP = ("override a setting by dotted key, e.g. --set law.alpha=2 --set cont
             "`aicbf config SCENARIO` lists every key with its value and doc")
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one ``aicbf: error:`` line naming the command and its ``--help``."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"aicbf: error: {self.prog}: {message}; see {self.prog} --help\n")
+
+
+def _value_options(parser: argparse.ArgumentParser) -> set[str]:
+    """The long options of ``parser`` and its subcommands that take a value (``--T``, ``--seeds``, ...)."""
+    found: set[str] = set()
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                found |= _value_options(child)
+        elif action.option_strings and action.nargs != 0:
+            found |= {option for option in action.option_strings if option.startswith("--")}
+    return found
+
+
+def _join_dash_values(argv: list[str], options: set[str]) -> list[str]:
+    """``--seeds -1:3`` as ``--seeds=-1:3``: argparse takes a value that starts with ``-`` and is no plain negative
+    number for an option, and would say that ``--seeds`` expects an argument instead of what is wrong with it."""
+    joined: list[str] = []
+    i = 0
+    while i < len(argv):
+        token = argv[i]
+        after = argv[i + 1] if i + 1 < len(argv) else None
+        if (token in options and after is not None and after.startswith("-") and after != "--"
+                and after.split("=", 1)[0] not in options and after not in ("-h", "--help")):
+            joined.append(f"{token}={after}")
+            i += 2
+            continue
+        joined.append(token)
+        i += 1
+    return joined
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="aicbf", description=DESCRIPTION)
+    parser = _Parser(prog="aicbf", description=DESCRIPTION)
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="list the scenarios").set_defaults(func=cmd_list)
 
@@ -651,7 +703,8 @@ def main(argv: list[str] | None = None) -> int:
     A closed stdout (``aicbf list | head``) ends the command quietly with ``128 + SIGPIPE``, as Unix tools do.
     """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser.parse_args(_join_dash_values(argv, _value_options(parser)))
     try:
         code = args.func(args)
         sys.stdout.flush()

@@ -10,6 +10,7 @@ single output file.
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import tempfile
@@ -41,6 +42,24 @@ def _nearest_existing(path: Path) -> Path:
     return current
 
 
+def _not_a_folder(flag: str, path: Path, existing: Path) -> ConfigError:
+    """The error for ``path`` whose nearest existing part ``existing`` is not a folder: a file, a symbolic link
+    that leads nowhere, or one that leads to itself."""
+    if existing.is_symlink():
+        target = os.readlink(existing)
+        try:
+            existing.resolve(strict=True)
+            what = "a link to something that is not a folder"
+        except RuntimeError:
+            what = "a symbolic link that loops (it leads back to itself)"
+        except OSError as exc:
+            what = ("a symbolic link that loops (it leads back to itself)" if exc.errno == errno.ELOOP else
+                    "a symbolic link to a path that does not exist")
+        return ConfigError(f"{flag} {path}: {existing} is {what} ({existing} -> {target}); remove the link, point it "
+                           "at a folder, or choose another path")
+    return ConfigError(f"{flag} {path} lies under the file {existing}; give a path whose parents are folders")
+
+
 def _probe_writable(folder: Path, target: Path, flag: str) -> None:
     """Create and remove a temporary folder in ``folder``; :class:`ConfigError` naming ``target`` if that fails."""
     try:
@@ -58,7 +77,7 @@ def check_output_location(path: Path, flag: str = "--out") -> None:
         raise ConfigError(f"{flag} {path} is a file, not a folder; give a folder path (or remove the file)")
     existing = _nearest_existing(path.absolute())
     if not existing.is_dir():
-        raise ConfigError(f"{flag} {path} lies under the file {existing}; give a path whose parents are folders")
+        raise _not_a_folder(flag, path, existing)
     _probe_writable(existing, path, flag)
 
 
@@ -134,6 +153,6 @@ def check_output_file(value: str | os.PathLike[str], flag: str) -> Path:
         raise ConfigError(f"{flag} {path} is a folder; give a file path")
     existing = _nearest_existing(path.absolute().parent)
     if not existing.is_dir():
-        raise ConfigError(f"{flag} {path} lies under the file {existing}; give a path whose parents are folders")
+        raise _not_a_folder(flag, path, existing)
     _probe_writable(existing, path, flag)  # files are written through a temporary file beside them
     return path

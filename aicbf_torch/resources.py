@@ -74,6 +74,63 @@ def estimate_run_bytes(cfg: ScenarioConfig) -> MemoryEstimate:
     return MemoryEstimate(record=record, snapshots=snapshot_bytes, observers=observers)
 
 
+def estimate_swarm_bytes(cfg: ScenarioConfig) -> MemoryEstimate:
+    """An estimate of the memory a swarm run of ``cfg`` (a :class:`~aicbf_torch.scenarios.swarm.SwarmConfig`)
+    needs: each of its ``M`` controlled agents observes its ``M - 1 + K`` neighbours, so the observers and the
+    rows are those of a single-agent run of batch ``B M`` with ``M - 1 + K`` agents, and the pair metrics hold
+    ``(B, M, M)`` distances every step."""
+    elem = 4 if cfg.dtype == "float32" else 8
+    B, M, K = int(cfg.batch), int(cfg.n_controlled), int(cfg.n_agents)
+    N = M - 1 + K
+    n = len(cfg.observer.A)
+    nx = len(cfg.x0)
+    samples = cfg.steps // int(cfg.record_every) + 2
+    per_sample = elem * B * (2 * M * nx + K * n + 2)
+    record = 2 * samples * per_sample
+    weights, features = _parameters_per_agent(cfg, n)
+    working = WORKING_COPIES * B * M * N * max(weights, int(cfg.observer.width) * n) * elem
+    pairs = (RECORDED_PAIR_SIGNALS * elem + 2) * B * M * max(N, M)
+    observers = B * M * N * weights * elem + features * 8 + working + pairs
+    return MemoryEstimate(record=record, snapshots=0, observers=observers)
+
+
+def estimate_bytes(cfg: ScenarioConfig) -> MemoryEstimate:
+    """:func:`estimate_swarm_bytes` of a swarm scenario, :func:`estimate_run_bytes` of any other."""
+    return estimate_swarm_bytes(cfg) if getattr(cfg, "swarm", None) is not None else estimate_run_bytes(cfg)
+
+
+TENSORBOARD_PER_RECORD_BYTE = 4
+"""Bytes of TensorBoard events written per byte of the in-memory record (measured: 8.5 MB of events for a 2.2 MB
+record of ``random``, T = 15 s)."""
+FIGURES_BYTES = 10 * 10**6
+"""An upper bound of the figures and the summary of one run."""
+
+
+def estimate_output_bytes(cfg: ScenarioConfig, *, figures: bool = True, tensorboard: bool = True) -> int:
+    """An estimate of the bytes one run of ``cfg`` writes into its folder (events, figures, summary)."""
+    record = estimate_bytes(cfg).record
+    return TENSORBOARD_PER_RECORD_BYTE * record * bool(tensorboard) + FIGURES_BYTES * bool(figures) + 10**6
+
+
+def check_free_space(folder: os.PathLike | str, needed: int, what: str = "the run",
+                     fix: str = "write less (--no-tensorboard, --no-figures, --record-every K)") -> None:
+    """Raise :class:`ConfigError` when the file system of ``folder`` (or of its nearest existing parent) has fewer
+    than ``needed`` bytes free; ``fix`` ends the message."""
+    import shutil
+    from pathlib import Path
+
+    existing = Path(folder).absolute()
+    while not existing.exists() and existing.parent != existing:
+        existing = existing.parent
+    try:
+        free = shutil.disk_usage(existing).free
+    except OSError:
+        return
+    if free < needed:
+        raise ConfigError(f"{what} writes about {format_bytes(needed)} into {folder}, but its file system has "
+                          f"{format_bytes(free)} free; free some space, choose another --out, or {fix}")
+
+
 def available_memory() -> int | None:
     """The bytes of memory available to a new allocation (``MemAvailable`` of ``/proc/meminfo``), or ``None``."""
     try:
@@ -116,13 +173,13 @@ def _count(value: int) -> str:
 
 def check_memory(cfg: ScenarioConfig, available: int | None = None, what: str = "the run",
                  fix: str | None = None) -> MemoryEstimate:
-    """Raise :class:`ConfigError` when :func:`estimate_run_bytes` of ``cfg`` exceeds the available memory.
+    """Raise :class:`ConfigError` when :func:`estimate_bytes` of ``cfg`` exceeds the available memory.
 
     ``available`` defaults to :func:`available_memory`; with neither known nothing is refused.
     Only CPU runs are checked (a GPU's memory is not the machine's). ``fix`` replaces the advice
     at the end of the message.
     """
-    estimate = estimate_run_bytes(cfg)
+    estimate = estimate_bytes(cfg)
     if torch.device(cfg.device).type != "cpu":
         return estimate
     available = available_memory() if available is None else available
@@ -131,8 +188,10 @@ def check_memory(cfg: ScenarioConfig, available: int | None = None, what: str = 
     if fix is None:
         fix = (f"record less often (--record-every K or --set record_every=K, now {cfg.record_every}), or lower "
                "the batch, T or observer.width, or raise dt")
+    agents = (f"{_count(cfg.n_controlled)} controlled and {cfg.n_agents} external agents"
+              if getattr(cfg, "swarm", None) is not None else f"{cfg.n_agents} agents")
     raise ConfigError(
-        f"{what} ({cfg.name}, batch={_count(cfg.batch)}, {cfg.n_agents} agents, observer.width="
+        f"{what} ({cfg.name}, batch={_count(cfg.batch)}, {agents}, observer.width="
         f"{_count(cfg.observer.width)}, {_count(cfg.steps)} steps) needs about {format_bytes(estimate.total)} of "
         f"memory (record {format_bytes(estimate.record)}, weight snapshots {format_bytes(estimate.snapshots)}, "
         f"observers {format_bytes(estimate.observers)}) but {format_bytes(available)} is available; {fix}"

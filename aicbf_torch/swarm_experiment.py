@@ -79,20 +79,23 @@ def print_swarm_summary(summary: dict) -> None:
 def cmd_run_swarm(args, cfg: SwarmConfig) -> int:
     """``aicbf run`` of a swarm scenario (the command line's ``args``; ``cfg`` built from them)."""
     from .exceptions import ConfigError
-    from .outputs import prepare_output_dir
-    from .resources import check_device
+    from .incomplete import prepare_run_dir, run_key, run_until_done
+    from .resources import check_free_space, check_resources, estimate_output_bytes
 
     if getattr(args, "observer_checkpoint", None) is not None:
         raise ConfigError(f"--observer-checkpoint warm-starts the observers of a single-agent scenario; the swarm "
                           f"{cfg.name} builds each agent's observers of the others itself: drop the option")
-    check_device(cfg)
+    check_resources(cfg)
     default = Path("runs") / args.scenario.replace("/", "_") / cfg.mode
-    out = prepare_output_dir(default if args.out is None else args.out, overwrite=args.overwrite)
     animate = bool(getattr(args, "animate", False))
+    key = run_key("run", {"config": cfg.to_dict(), "outputs": [args.no_figures, args.no_tensorboard, animate]})
+    out = prepare_run_dir(default if args.out is None else args.out, key, overwrite=args.overwrite)
     from .cli import _stage_printer
 
-    result = run_swarm_experiment(cfg, out, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
-                                  animate=animate, progress=not args.quiet, report=_stage_printer(args))
+    check_free_space(out, estimate_output_bytes(cfg, figures=not args.no_figures, tensorboard=not args.no_tensorboard))
+    with run_until_done(out, key, f"aicbf run {args.scenario}"):
+        result = run_swarm_experiment(cfg, out, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
+                                      animate=animate, progress=not args.quiet, report=_stage_printer(args))
     print_swarm_summary(result.summary)
     wrote = ["summary.json"] + ([] if args.no_figures else ["swarm_snapshots.png"]) + (["swarm.gif"] if animate else [])
     events = "" if args.no_tensorboard else f", TensorBoard events in {out}/tb"
@@ -104,21 +107,27 @@ def cmd_compare_swarm(args, cfg: SwarmConfig) -> int:
     """``aicbf compare`` of a swarm scenario: every mode of :data:`~aicbf_torch.experiment.COMPARE_MODES` into
     ``OUT/MODE`` and ``OUT/comparison.json`` (each mode's summary)."""
     from .experiment import COMPARE_MODES
-    from .outputs import prepare_output_dir
-    from .resources import check_device
+    from .incomplete import prepare_run_dir, run_key, run_until_done
+    from .resources import check_free_space, check_resources, estimate_output_bytes
 
-    check_device(cfg)
+    check_resources(cfg)
     default = Path("runs") / args.scenario.replace("/", "_") / "compare"
-    out = prepare_output_dir(default if args.out is None else args.out, overwrite=args.overwrite)
+    key = run_key("compare", {"config": cfg.to_dict(), "outputs": [args.no_figures, args.no_tensorboard]})
+    out = prepare_run_dir(default if args.out is None else args.out, key, overwrite=args.overwrite)
     summaries = {}
-    for mode in COMPARE_MODES:
-        result = run_swarm_experiment(cfg.replace(mode=mode), out / mode, figures=not args.no_figures,
-                                      tensorboard=not args.no_tensorboard, progress=not args.quiet)
-        s = summaries[mode] = result.summary
-        distance = s["min_pair_distance"]
-        print(f"{mode:6s} colliding_pairs={s['pair_collisions']} min_pair_distance="
-              f"{'-' if distance is None else f'{distance:.3f}'} agents_at_goal={s['agents_at_goal']}/{s['n_agents']}")
-    write_json(out / "comparison.json", summaries)
+    check_free_space(out, len(COMPARE_MODES) * estimate_output_bytes(cfg, figures=not args.no_figures,
+                                                                     tensorboard=not args.no_tensorboard),
+                     what="the comparison")
+    with run_until_done(out, key, f"aicbf compare {args.scenario}"):
+        for mode in COMPARE_MODES:
+            result = run_swarm_experiment(cfg.replace(mode=mode), out / mode, figures=not args.no_figures,
+                                          tensorboard=not args.no_tensorboard, progress=not args.quiet)
+            s = summaries[mode] = result.summary
+            distance = s["min_pair_distance"]
+            print(f"{mode:6s} colliding_pairs={s['pair_collisions']} min_pair_distance="
+                  f"{'-' if distance is None else f'{distance:.3f}'} agents_at_goal="
+                  f"{s['agents_at_goal']}/{s['n_agents']}")
+        write_json(out / "comparison.json", summaries)
     print(f"wrote {out}/comparison.json and one folder per mode")
     return 0
 

@@ -119,8 +119,18 @@ def _read_only_dir(tmp_path: Path) -> Path:
     pytest.skip("this user (root?) can write into a read-only folder, so the case cannot be made to fail")
 
 
+def _link(tmp: Path, target: str) -> Path:
+    path = tmp / "link"
+    path.symlink_to(target)
+    return path
+
+
 OUT_CASES = {
     "empty": (lambda tmp: "", "--out is empty"),
+    "a dangling link": (lambda tmp: _link(tmp, str(tmp / "nowhere")), "symbolic link to a path that does not exist"),
+    "under a dangling link": (lambda tmp: _link(tmp, str(tmp / "nowhere")) / "sub",
+                              "symbolic link to a path that does not exist"),
+    "under a looping link": (lambda tmp: _link(tmp, "link") / "sub", "symbolic link that loops"),
     "a file": (lambda tmp: _file(tmp), "is a file, not a folder"),
     "under a file": (lambda tmp: _file(tmp) / "sub", "lies under the file"),
     "proc": (lambda tmp: "/proc/x", "cannot write in /proc"),
@@ -191,7 +201,7 @@ def test_overwrite_replaces_the_run_folder_whole(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr("aicbf_torch.experiment.run_experiment", fake_run)
     assert main(["run", "paper", "--T", "0.1", "--no-figures", "--quiet", "--out", str(out), "--overwrite"]) == 0
-    assert seen["entries"] == []
+    assert seen["entries"] == ["INCOMPLETE"]  # only the marker of the run under way: the old files are gone
     assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
     assert json.loads((out / "summary.json").read_text()) == {"T": 0.1}
     assert outside.read_text() == "not in the run folder"
@@ -428,9 +438,14 @@ def test_more_local_workers_than_cores_run_as_many_as_cores_and_say_so(tmp_path)
 
 @pytest.mark.parametrize("argv, named", [
     (["montecarlo", "swarm-circle-1", "--seeds", "0:2"], "a swarm needs at least 2 controlled UAVs"),
+    (["run", "swarm-circle-100000", "--T", "1"], "100000 controlled and 0 external agents"),
+    (["run", "swarm-circle-4", "--T", "1", "--batch", "100000000"], "TB of memory"),
+    (["run", "swarm-circle-4", "--T", "1e9"], "100000000000 steps"),
+    (["compare", "swarm-circle-100000", "--T", "1"], "TB of memory"),
+    (["montecarlo", "swarm-circle-20000", "--seeds", "0:2"], "the Monte Carlo's concurrent batches"),
     (["run", "swarm-circle-2", "--T", "0.05", "--observer-checkpoint", "paper"], "drop the option"),
 ])
-def test_swarm_options_that_cannot_work_are_refused_before_any_folder(tmp_path, capsys, argv, named):
+def test_swarm_options_that_cannot_work_are_refused_before_any_folder(tmp_path, capsys, argv, named, limited_memory):
     out = tmp_path / "out"
     assert main([*argv, "--out", str(out)]) == 2
     assert named in one_error_line(capsys)
@@ -470,3 +485,37 @@ def test_a_montecarlo_resumed_with_another_spelling_of_the_same_value_resumes(tm
     before = (out / "results.jsonl").read_bytes()
     assert main([*base, "--set", "law.alpha=2.0"]) == 0, capsys.readouterr().err
     assert (out / "results.jsonl").read_bytes() == before  # the same run: nothing ran again
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["montecarlo", "random", "--seeds", "-1:3"], "--seeds '-1:3' gives no seeds or a negative one"),
+    (["run", "paper", "--T", "-inf"], "numbers must be finite"),
+    (["run", "paper", "--T", "-1e3"], "T must be > 0"),
+    (["run", "paper", "--seed", "-5", "--T", "0.05"], "seed must be a non-negative integer, got -5"),
+    (["run", "paper", "--set", "observer.seed=-1", "--T", "0.05"], "observer.seed must be a non-negative integer"),
+    (["checkpoint", "export", "paper", "--format", "tflite", "--out", "x"], "invalid choice: 'tflite'"),
+    (["montecarlo", "random", "--seeds", "--modes", "raicbf"], "--seeds: expected one argument"),
+    ([], "the following arguments are required"),
+])
+def test_values_argparse_would_misread_give_one_error_line(argv, named, tmp_path, capsys, no_simulation):
+    """A value that starts with '-' is the option's value, not another option, and every parse error is one
+    line that names the command's --help."""
+    out = tmp_path / "out"
+    try:
+        code = main([*argv, "--out", str(out)] if argv and argv[0] in ("run", "montecarlo") else argv)
+    except SystemExit as stop:  # argparse's own errors leave through sys.exit, as --help does
+        code = stop.code
+    assert code == 2
+    assert named in one_error_line(capsys)
+    assert not out.exists()
+
+
+def test_local_workers_are_capped_by_the_memory_they_need(tmp_path, monkeypatch):
+    from aicbf_torch.montecarlo import run_montecarlo
+    from aicbf_torch.montecarlo.runner import WORKER_BASE_BYTES
+
+    monkeypatch.setattr("os.cpu_count", lambda: 8)
+    monkeypatch.setattr("aicbf_torch.resources.available_memory", lambda: int(2.5 * WORKER_BASE_BYTES))
+    with pytest.warns(UserWarning, match=r"workers = 4 would need about .* is available; running 2"):
+        rows = run_montecarlo("random-2", [0, 1], ["none"], tmp_path / "mc", T=0.05, workers=4, chunk_size=1)
+    assert len(rows) == 2

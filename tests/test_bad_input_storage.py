@@ -392,6 +392,28 @@ def test_a_montecarlo_resumes_over_rows_lacking_metrics(tmp_path):
     assert "line 1" in str(record[0].message) and "lack 'collisions'" in str(record[0].message)
 
 
+@pytest.mark.parametrize("edit, reason", [
+    (lambda m: m.pop("agent_time_to_goal"), "lack 'agent_time_to_goal'"),
+    (lambda m: m.update(pair_collisions="many"), "'pair_collisions' is \"many\""),
+    (lambda m: m.update(agent_time_to_goal=["soon"]), "neither a number nor null"),
+    (lambda m: m.update(deadlock=0), "'deadlock' is 0"),
+])
+def test_a_swarm_montecarlo_resumes_over_broken_swarm_rows(tmp_path, edit, reason):
+    from aicbf_torch.montecarlo import read_results, run_montecarlo
+
+    first = run_montecarlo("swarm-circle-2", [0], ["none"], tmp_path, T=0.1)
+    path = tmp_path / "results.jsonl"
+    row = json.loads(path.read_text().splitlines()[0])
+    edit(row["metrics"])
+    path.write_text(json.dumps(row) + "\n")
+    with pytest.warns(UserWarning) as record:
+        assert read_results(path) == []
+    assert reason in str(record[0].message)
+    with pytest.warns(UserWarning, match="line 1 is not a valid result row"):
+        again = run_montecarlo("swarm-circle-2", [0], ["none"], tmp_path, T=0.1)
+    assert [r["seed"] for r in again] == [r["seed"] for r in first] == [0]
+
+
 # -- workers die with their parent, SIGTERM stops cleanly ------------------------------------------------------------
 def _children(pid: int) -> list[int]:
     out = []
@@ -557,6 +579,123 @@ def _montecarlo_sigterm(tmp_path: Path, backend: str, workers: int, wait_until) 
         if proc.poll() is None:
             proc.kill()
         _kill_all(helpers)
+
+
+@needs_proc
+@pytest.mark.parametrize("command, signum", [("run", signal.SIGTERM), ("compare", signal.SIGINT),
+                                             pytest.param("run", signal.SIGINT, marks=pytest.mark.slow),
+                                             pytest.param("compare", signal.SIGTERM, marks=pytest.mark.slow)])
+def test_a_signal_during_run_or_compare_is_one_line_and_leaves_the_folder_marked_incomplete(
+        tmp_path, command, signum, wait_until):
+    from aicbf_torch.incomplete import MARKER
+
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "aicbf_torch.cli", command, "paper", "--T", "60", "--quiet", "--no-figures",
+           "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=dict(os.environ, PYTHONWARNINGS="ignore"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert wait_until(lambda: (out / MARKER).exists(), while_running=proc), proc.communicate()[1][-2000:]
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + signum, err[-3000:]
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"aicbf: stopped by signal {int(signum)}"), err[-3000:]
+    assert str(out) in lines[0] and "marked incomplete" in lines[0]
+    assert (out / MARKER).is_file()
+
+
+def test_an_incomplete_folder_is_redone_by_the_same_run_and_refused_to_another(tmp_path, capsys):
+    from aicbf_torch.cli import main
+    from aicbf_torch.incomplete import MARKER, prepare_run_dir, run_key, run_until_done
+
+    out = tmp_path / "out"
+    key = run_key("run", {"T": 1})
+    with pytest.raises(RuntimeError), run_until_done(out, key, "a run"):
+        (out / "partial.txt").write_text("half")
+        raise RuntimeError("crashed")
+    assert (out / MARKER).is_file()
+    with pytest.raises(ConfigError, match="partial files of another run that did not finish"):
+        prepare_run_dir(out, run_key("run", {"T": 2}))
+    assert (out / "partial.txt").exists()  # refused: nothing removed
+    assert prepare_run_dir(out, key) == out
+    assert not any(out.iterdir())  # the same run: its partial files are replaced
+    argv = ["run", "paper", "--T", "0.05", "--quiet", "--no-figures", "--no-tensorboard",
+            "--out", str(tmp_path / "done")]
+    assert main(argv) == 0
+    assert not (tmp_path / "done" / MARKER).exists() and (tmp_path / "done" / "summary.json").exists()
+
+
+@pytest.mark.parametrize("command", ["run", "compare"])
+def test_a_disk_without_room_for_the_outputs_is_refused_before_the_run(tmp_path, capsys, monkeypatch, command):
+    import shutil
+    from collections import namedtuple
+
+    from aicbf_torch.cli import main
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**9, 10**9 - 10**5, 10**5))
+    monkeypatch.setattr("aicbf_torch.experiment.run_experiment", lambda *a, **k: pytest.fail("the run started"))
+    monkeypatch.setattr("aicbf_torch.experiment.compare_modes", lambda *a, **k: pytest.fail("the run started"))
+    out = tmp_path / "out"
+    assert main([command, "paper", "--T", "0.05", "--quiet", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"into {out}, but its file system has 100 kB free" in err and "--no-tensorboard" in err
+    assert not out.exists()
+
+
+def test_a_full_disk_during_a_run_names_the_folder_and_leaves_it_marked_incomplete(tmp_path, capsys, monkeypatch):
+    import errno
+
+    from aicbf_torch.cli import main
+    from aicbf_torch.incomplete import MARKER
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")  # a stream's write names no file
+
+    monkeypatch.setattr("aicbf_torch.experiment.run_experiment", full)
+    out = tmp_path / "out"
+    assert main(["run", "paper", "--T", "0.05", "--quiet", "--out", str(out)]) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert lines == [f"aicbf: error: No space left on device ({out}); check the path, its permissions and the free "
+                     "space"]
+    assert (out / MARKER).is_file()
+
+
+@pytest.mark.parametrize("fmt", ["torch-export", "onnx"])
+def test_a_failed_export_keeps_the_file_it_would_replace(tmp_path, monkeypatch, fmt):
+    from aicbf_torch.checkpoints import export_observer
+
+    if fmt == "onnx":
+        pytest.importorskip("onnxscript")
+    out = tmp_path / ("obs.pt2" if fmt == "torch-export" else "obs.onnx")
+    out.write_bytes(b"the user's earlier export")
+
+    def full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch.export if fmt == "torch-export" else torch.onnx, "save" if fmt == "torch-export"
+                        else "export", full)
+    with pytest.raises(ConfigError, match=f"could not write {out}: .*No space left on device"):
+        export_observer(REPO / "checkpoints" / "paper.safetensors", out, fmt)
+    assert out.read_bytes() == b"the user's earlier export"
+    assert [p.name for p in tmp_path.iterdir()] == [out.name]  # no temporary file left
+
+
+def test_an_export_without_room_is_refused_before_writing(tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    from aicbf_torch.checkpoints import export_observer
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**9, 10**9, 0))
+    with pytest.raises(ConfigError, match="torch-export export writes about .* has 0 B free"):
+        export_observer(REPO / "checkpoints" / "paper.safetensors", tmp_path / "obs.pt2")
+    assert not any(tmp_path.iterdir())
 
 
 @needs_proc

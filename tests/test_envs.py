@@ -198,6 +198,10 @@ def test_bad_input_is_refused_with_the_fix():
         env.step(np.zeros(3))
     with pytest.raises(MeasurementError, match="NaN"):
         env.step(np.array([np.nan, 0.0]))
+    for action, named in ((["a", "b"], "holds <U1 values"), ({"u": 1}, "action is a dict"), ([1 + 2j, 0], "complex"),
+                          (None, "NoneType"), ("ab", "action is a str"), (np.array([True, False]), "bool")):
+        with pytest.raises(ShapeError, match=named):
+            env.step(action)
     with pytest.raises(ConfigError, match="filter mode"):
         SafetyFilter(env, mode="none")
     with pytest.raises(ConfigError, match="AICBFEnv"):

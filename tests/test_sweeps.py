@@ -242,3 +242,22 @@ def test_sigterm_then_resume_runs_every_configuration_once(tmp_path, wait_until)
     assert len(ids) == len(set(ids)) == 12
     assert {r.run_id for r in load_sweep(sweep_file).runs} == set(ids)
     assert [comparable_row(r) for r in rows[: len(first)]] == [comparable_row(r) for r in first]
+
+
+AGENTS_3 = ('"external.z0" = [[0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 0.0, 0.0], [2.0, 2.0, 0.0, 0.0]]\n'
+            '"external.goals" = [[3.0, 3.0], [4.0, 4.0], [5.0, 5.0]]\n')
+GAINS_1 = "".join(f'"external.{k}" = {v}\n' for k, v in (("kp", 0.6), ("kv", 1.0), ("drag", 0.2), ("swirl", 0.0),
+                                                         ("maneuver_amp", 0.0), ("maneuver_freq", 1.0),
+                                                         ("maneuver_phase", 0.0)))
+
+
+def test_a_base_that_changes_the_agent_count_consistently_is_checked_as_a_whole():
+    import tomllib
+
+    from aicbf_torch.sweeps import parse_sweep
+
+    doc = f'[sweep]\nname = "n3"\nscenario = "random-2"\n[base]\nT = 0.05\n{AGENTS_3}{GAINS_1}[axes]\nalpha = [1.0]\n'
+    sweep = parse_sweep(tomllib.loads(doc), source="n3.toml")
+    assert all(len(run.overrides["external.z0"]) == 3 for run in sweep.runs)
+    with pytest.raises(SweepError, match=r"\[base\]: external.swirl lists 2 values for 3 external agents"):
+        parse_sweep(tomllib.loads(doc.replace(GAINS_1, "")), source="n3.toml")

@@ -28,8 +28,10 @@ from typing import Any
 import torch
 from torch import nn
 
+from ..atomic import temp_name
 from ..exceptions import ConfigError
 from ..observers.bank import ObserverBank
+from ..resources import check_free_space
 from .export_formats import FORMATS, SUFFIXES
 
 
@@ -109,12 +111,32 @@ def export_observer(
     rates = ObserverRates(bank).eval()
     inputs = example_inputs(bank)
     sig = signature(bank, fmt, out)
-    if fmt == "torch-export":
-        program = _torch_export(rates, inputs)
-        torch.export.save(program, out, extra_files={"signature.json": json.dumps(asdict(sig))})
-    else:
-        _onnx_export(rates, inputs, out)
+    weights = sum(p.numel() * p.element_size() for p in bank.parameters())
+    weights += sum(b.numel() * b.element_size() for b in bank.buffers())
+    check_free_space(out.parent, EXPORT_FACTOR * weights + EXPORT_BASE_BYTES, what=f"the {fmt} export",
+                     fix="export a smaller bank")
+    program = _torch_export(rates, inputs) if fmt == "torch-export" else None
+    temp = out.parent / temp_name(out.name)
+    try:
+        if program is not None:
+            try:
+                torch.export.save(program, temp, extra_files={"signature.json": json.dumps(asdict(sig))})
+            except (OSError, RuntimeError) as exc:
+                raise ConfigError(f"could not write {out}: {exc}; check the folder's permissions and the free "
+                                  "space") from exc
+        else:
+            _onnx_export(rates, inputs, temp, out)
+        os.replace(temp, out)  # a file of that name is replaced only by a complete export
+    finally:
+        temp.unlink(missing_ok=True)
     return sig
+
+
+EXPORT_FACTOR = 4
+"""Bytes an export may take per byte of the bank's weights and buffers (the program holds them once, with
+constants and the archive's overhead)."""
+EXPORT_BASE_BYTES = 2 * 10**6
+"""Bytes an export of the smallest bank may take (the program's graph; measured 47 kB for ``paper``)."""
 
 
 def _torch_export(rates: nn.Module, inputs: tuple[torch.Tensor, ...]) -> Any:
@@ -128,7 +150,8 @@ def _torch_export(rates: nn.Module, inputs: tuple[torch.Tensor, ...]) -> Any:
         ) from exc
 
 
-def _onnx_export(rates: nn.Module, inputs: tuple[torch.Tensor, ...], out: Path) -> None:
+def _onnx_export(rates: nn.Module, inputs: tuple[torch.Tensor, ...], temp: Path, out: Path) -> None:
+    """Write the ONNX program of ``rates`` to ``temp`` (named ``out`` in messages)."""
     missing = [name for name in ("onnx", "onnxscript") if not _importable(name)]
     if missing:
         raise ConfigError(
@@ -141,7 +164,7 @@ def _onnx_export(rates: nn.Module, inputs: tuple[torch.Tensor, ...], out: Path) 
     try:
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore", FutureWarning)
-            torch.onnx.export(rates, inputs, str(out), dynamo=True, input_names=["zhat", "y"],
+            torch.onnx.export(rates, inputs, str(temp), dynamo=True, input_names=["zhat", "y"],
                               output_names=["zhat_dot"], verbose=False, report=False, external_data=False)
     except OSError as exc:
         raise ConfigError(f"could not write {out}: {exc.strerror or exc}; check the folder's permissions and the "

@@ -168,6 +168,8 @@ class SafetyController:
         x = (torch.randn(probes, n, generator=gen, dtype=torch.float64) * 3.0).to(**opts)
         zhat = (torch.randn(probes, 1, n, generator=gen, dtype=torch.float64) * 3.0).to(**opts)
         margin = torch.zeros(probes, 1, **opts)
+        if not self._check_barrier_values(barrier, x, zhat, margin, self.config.on_nonfinite):
+            return
         try:
             g = self.dynamics.g(x)  # (B, n, m)
             with torch.enable_grad():
@@ -198,6 +200,37 @@ class SafetyController:
                 "(L_g h != 0 at random states, e.g. a norm over positions and velocities when the inputs are "
                 "accelerations): use relative_degree=1"
             )
+
+    @staticmethod
+    def _check_barrier_values(barrier: Barrier, x: torch.Tensor, zhat: torch.Tensor, margin: torch.Tensor,
+                              on_nonfinite: str = "raise") -> bool:
+        """Refuse a barrier whose ``h(x: (n,), zhat: (n,), margin: ())`` is no 0-d tensor, or is NaN or infinite
+        at every probe ``x (P, n)``, ``zhat (P, 1, n)``, ``margin (P, 1)`` (with ``on_nonfinite = "fallback"``
+        the latter is warned, and the run counts its steps). Returns whether its derivatives can be probed."""
+        try:
+            with torch.no_grad():
+                values = [barrier.h(x[i], zhat[i, 0], margin[i, 0]) for i in range(x.shape[0])]
+        except (RuntimeError, TypeError, ValueError, IndexError):
+            return True  # the derivative probe reports a barrier that cannot be evaluated
+        first = values[0]
+        contract = "h(x: (n,), zhat: (n,), margin: ()) must return a 0-d torch.Tensor computed from its arguments"
+        if not isinstance(first, torch.Tensor):
+            raise ShapeError(f"barrier {barrier!r} returned a {type(first).__name__}, not a tensor: {contract} "
+                             "(a Python number has no gradient for the rows)")
+        if first.ndim != 0:
+            fix = "index it, e.g. h[0]" if first.numel() == 1 else "reduce it to one value, e.g. .sum() or .amin()"
+            raise ShapeError(f"barrier {barrier!r} returned shape {tuple(first.shape)}: {contract} (one value per "
+                             f"pair of states); {fix}")
+        if not any(bool(torch.isfinite(v)) for v in values if isinstance(v, torch.Tensor) and v.ndim == 0):
+            problem = (f"barrier {barrier!r} is NaN or infinite at every one of {len(values)} random states (x and "
+                       "zhat of scale 3): h must be finite where the agents can be; check for a division by zero, "
+                       "a log or sqrt of a negative number, or a NaN constant")
+            if on_nonfinite == "raise":
+                raise MeasurementError(f"{problem} (or set controller.on_nonfinite='fallback' to run it, counted)")
+            warnings.warn(f"{problem}; with controller.on_nonfinite='fallback' every step takes the fallback "
+                          "input (counted in nonfinite_rows_steps)", RuntimeWarning, stacklevel=4)
+            return False
+        return True
 
     def _check_second_order(self, barrier: Barrier, x: torch.Tensor, zhat: torch.Tensor, margin: torch.Tensor,
                             g: torch.Tensor, probes: int) -> None:

@@ -231,7 +231,15 @@ class AICBFEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _input(self, action: np.ndarray) -> torch.Tensor:
         m = self.dims[1]
-        a = np.asarray(action, dtype=np.float64)
+        expected = f"a sequence or array of {m} real numbers (one per input of the local agent)"
+        if isinstance(action, (dict, str, bytes)) or action is None:
+            raise ShapeError(f"action is a {type(action).__name__}; expected {expected}")
+        raw = np.asarray(action)
+        if raw.dtype.kind == "c":
+            raise ShapeError(f"action {raw.tolist()} is complex; expected {expected}")
+        if raw.dtype.kind not in "iuf":
+            raise ShapeError(f"action {raw.tolist()!r:.200} holds {raw.dtype} values; expected {expected}")
+        a = raw.astype(np.float64)
         if a.shape != (m,):
             raise ShapeError(f"action has shape {a.shape}, expected ({m},): one value per input of the local agent")
         if not np.all(np.isfinite(a)):

@@ -177,6 +177,26 @@ _METRIC_TYPES: dict[str, tuple[type, ...]] = {
     "goal_blocked_by": (list,),
 }
 """The metrics the Monte Carlo reports read, with their types."""
+_SWARM_METRIC_TYPES: dict[str, tuple[type, ...]] = {
+    "agent_time_to_goal": (list,),
+    "agents_at_goal": (int,),
+    "pair_collisions": (int,),
+    "deadlock": (bool,),
+    "min_pair_distance": (*_NUMBER, type(None)),
+}
+"""The further metrics the swarm reports read (rows of a swarm family)."""
+
+
+def _is_swarm_row(row: Mapping[str, Any]) -> bool:
+    family = row.get("family")
+    if not isinstance(family, str):
+        return False
+    from .swarm import is_swarm_family
+
+    try:
+        return is_swarm_family(family)
+    except AicbfError:
+        return False
 
 
 def montecarlo_row_problem(row: Any) -> str | None:
@@ -192,7 +212,10 @@ def montecarlo_row_problem(row: Any) -> str | None:
         if row.get(key) is None:
             return f"it has no {key} ({kind})"
     metrics: Mapping[str, Any] = row["metrics"]
-    for key, types in _METRIC_TYPES.items():
+    if not isinstance(metrics, Mapping):
+        return "its metrics are not an object"
+    types_of = {**_METRIC_TYPES, **(_SWARM_METRIC_TYPES if _is_swarm_row(row) else {})}
+    for key, types in types_of.items():
         if key not in metrics:
             return f"its metrics lack {key!r}"
         value = metrics[key]
@@ -201,6 +224,8 @@ def montecarlo_row_problem(row: Any) -> str | None:
     bad = _non_finite(metrics)
     if bad is not None:
         return f"its metric {bad!r} holds NaN or Infinity, which the toolkit never writes (it writes null)"
+    if "agent_time_to_goal" in types_of and not all(t is None or _is_real(t) for t in metrics["agent_time_to_goal"]):
+        return "its metric 'agent_time_to_goal' holds an entry that is neither a number nor null"
     for number, cause in enumerate(metrics["collision_causes"]):
         problem = _cause_problem(cause)
         if problem is not None:
@@ -242,6 +267,29 @@ def _cause_problem(cause: Any) -> str | None:
         if key not in cause or not (cause[key] is None or _is_real(cause[key])):
             return f"lacks the number {key!r}"
     return None
+
+
+WORKER_BASE_BYTES = 450 * 10**6
+"""The memory of one worker process before its batch (the interpreter, torch and the toolkit; measured about
+400 MB)."""
+
+
+def _workers_that_fit(cfg: Any, workers: int, chunk: int, seeds: int) -> int:
+    """``workers``, or fewer (with a warning) where that many worker processes, each holding one batch of
+    ``chunk`` scenarios of ``cfg``, would not fit in the memory available."""
+    from ..resources import available_memory, estimate_bytes, format_bytes
+
+    available = available_memory()
+    if available is None:
+        return workers
+    per_worker = WORKER_BASE_BYTES + estimate_bytes(cfg.replace(batch=min(chunk, seeds))).total
+    fit = max(1, int(available // per_worker))
+    if fit >= workers:
+        return workers
+    warnings.warn(f"workers = {workers} would need about {format_bytes(workers * per_worker)} of memory "
+                  f"({format_bytes(per_worker)} per worker: the process and one batch of {min(chunk, seeds)} "
+                  f"scenarios) but {format_bytes(available)} is available; running {fit}", stacklevel=3)
+    return fit
 
 
 def read_results(path: Path) -> list[dict]:
@@ -337,7 +385,10 @@ def run_montecarlo(
     overrides = coerce_overrides(family, {**MONTECARLO_DEFAULTS, **(overrides or {})})
     from ..scenarios import get_scenario
 
-    get_scenario(family, seed=int(seeds[0]), mode=split_mode(modes[0])[0], T=T, **overrides)  # refuse bad settings
+    first = get_scenario(family, seed=int(seeds[0]), mode=split_mode(modes[0])[0], T=T, **overrides)  # bad settings
+    if backend == "local" and workers > 1:
+        workers = _workers_that_fit(first, workers, chunk_size or max(1, min(250, math.ceil(len(seeds) / workers))),
+                                    len(seeds))
     wanted = {run_id(family, T, overrides, m, s) for m in modes for s in seeds}
     from ..sweeps.runner import stop_on_signals
 

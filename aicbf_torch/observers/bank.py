@@ -172,6 +172,28 @@ class ObserverBank(nn.Module):
         return self.approximator.weight_norms()
 
     # -- checks ------------------------------------------------------------------------------
+    def nonfinite_problem(self, zhat: torch.Tensor | None = None) -> str | None:
+        """What is not finite in the observers at ``zhat (B, N, n)`` (default the bank's estimates): the
+        estimates, the weights or the network's output ``N_theta(zhat)``, naming the first scenario and agent;
+        ``None`` where all are finite."""
+        zhat = self.zhat if zhat is None else zhat
+        with torch.no_grad():
+            weights = list(self.approximator.parameters())
+            checks = [("its estimates zhat", zhat)]
+            checks += [(f"its weights {name}", p) for name, p in self.approximator.named_parameters()]
+            if bool(torch.isfinite(zhat).all()) and all(bool(torch.isfinite(p).all()) for p in weights):
+                checks.append(("the network's output N_theta(zhat)", self.approximator(zhat)))
+        network = getattr(self.approximator, "user_class", type(self.approximator).__name__)
+        for what, value in checks:
+            bad = ~torch.isfinite(value.detach())
+            if bool(bad.any()):
+                where = bad.nonzero()[0].tolist()
+                at = f" (scenario {where[0]}, agent {where[1]})" if value.dim() >= 2 and len(where) >= 2 else ""
+                return (f"the observer's {what.removeprefix('its ')} hold NaN or Inf{at}; network {network}: check "
+                        "its forward for a division, log or sqrt that can fail, or slow the law (a smaller "
+                        "law.alpha, law.sigma > 0 or law.w_max)")
+        return None
+
     def check_measurement(self, y: torch.Tensor) -> None:
         """Raise unless ``y`` is a finite ``(B, N, p)`` tensor."""
         expected = (self.batch, self.n_agents, self.output_dim)

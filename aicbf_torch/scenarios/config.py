@@ -156,6 +156,9 @@ class ScenarioConfig:
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+        for name, value in (("seed", self.seed), ("observer.seed", self.observer.seed)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ConfigError(f"{name} must be a non-negative integer, got {value!r}")
         if self.compile_backend not in COMPILE_BACKENDS:
             raise ConfigError(f"compile_backend {self.compile_backend!r} is unknown; "
                               f"valid: {', '.join(COMPILE_BACKENDS)}")
@@ -175,6 +178,16 @@ class ScenarioConfig:
                 f"external.z0 lists {n} agents and external.goals {len(self.external.goals)}; "
                 "give one start (4 values) and one goal (2 values) per external agent"
             )
+        self._check_per_agent(n)
+
+    def _check_per_agent(self, n: int) -> None:
+        """Each per-agent gain of :class:`ExternalConfig` is one number or one per agent (``n``)."""
+        for name in ("kp", "kv", "drag", "swirl", "maneuver_amp", "maneuver_freq", "maneuver_phase"):
+            value = getattr(self.external, name)
+            if isinstance(value, (list, tuple)) and len(value) not in (1, n):
+                raise ConfigError(f"external.{name} lists {len(value)} values for {n} external agents; give one "
+                                  f"number for all or one per agent (set external.{name} with the agents' new "
+                                  "count, as external.z0 and external.goals)")
 
     def _check_local_state(self) -> None:
         """``x0`` and ``x_goal`` must hold one value per state of the local model."""

@@ -43,7 +43,7 @@ from ..control.qp import QPResult, QPStatus
 from ..control.rows import RowsAndCLF
 from ..dynamics.external import ExternalUAVs
 from ..dynamics.local import LOCAL_MODELS
-from ..exceptions import ConfigError, ShapeError
+from ..exceptions import ConfigError, MeasurementError, ShapeError
 from ..exporting import exported
 from ..laws.base import ObserverLaw, viewable
 from ..laws.derivatives import OutputDerivative
@@ -101,6 +101,34 @@ class SimulationResult:
         return self.summaries[0]
 
 
+def check_arguments(config: object, *, network: object = None, bank: object = None, scenarios: object = None) -> None:
+    """Raise :class:`ConfigError` naming what is expected where an argument of :func:`simulate` or
+    :func:`build_simulation` has the wrong type (a scenario's name instead of its config, a dict, ``None``)."""
+    def is_config(value: object) -> bool:  # a ScenarioConfig (the scenarios layer sits above this one)
+        return all(hasattr(value, name) for name in ("build_observers", "controller_config", "with_overrides"))
+
+    def kind(value: object) -> str:
+        return f"{type(value).__name__} {value!r}" if isinstance(value, (str, int, float)) else type(value).__name__
+
+    if not is_config(config):
+        hint = (f"build it with get_scenario({config!r})" if isinstance(config, str) else
+                "build it with get_scenario(name, **overrides), e.g. get_scenario('paper', T=4.0)")
+        raise ConfigError(f"config must be a ScenarioConfig, got a {kind(config)}: {hint}")
+    if network is not None and not isinstance(network, nn.Module):
+        raise ConfigError(f"network must be a torch.nn.Module mapping (..., n) to (..., n), got a {kind(network)}")
+    if bank is not None and not isinstance(bank, ObserverBank):
+        hint = (f"load it with load_observer({bank!r}, batch=config.batch)[0]" if isinstance(bank, str) else
+                "build one with config.build_observers() or load one with load_observer(path)[0]")
+        raise ConfigError(f"bank must be an ObserverBank, got a {kind(bank)}: {hint}")
+    if scenarios is not None:
+        if isinstance(scenarios, (str, bytes)) or is_config(scenarios) or not isinstance(scenarios, Sequence):
+            raise ConfigError(f"scenarios must be a list of ScenarioConfig, got a {kind(scenarios)}")
+        wrong = [i for i, s in enumerate(scenarios) if not is_config(s)]
+        if wrong:
+            raise ConfigError(f"scenarios[{wrong[0]}] is a {kind(scenarios[wrong[0]])}, not a ScenarioConfig; build "
+                              "each with get_scenario(family, seed=s)")
+
+
 def build_simulation(
     config: ScenarioConfig,
     *,
@@ -120,6 +148,7 @@ def build_simulation(
         scenarios: a batch of distinct scenarios (see :func:`batch_scenarios`), one per batch entry,
             that differ from ``config`` only in their geometry and external dynamics (checked).
     """
+    check_arguments(config, network=network, bank=bank, scenarios=scenarios)
     if getattr(config, "swarm", None) is not None:
         raise ConfigError(f"scenario {config.name!r} is a swarm of controlled agents; run it with "
                           "aicbf_torch.sim.swarm.simulate_swarm (aicbf run, aicbf compare, aicbf montecarlo)")
@@ -530,6 +559,7 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
     u_plausible = controller.config.u_plausible
     started = time.perf_counter()
     t = 0.0
+    diverged = False  # the observers' estimates have left the finite numbers (reported once)
     for k in iterator:
         with section("measure"):
             tt = torch.tensor(t, dtype=x.dtype, device=x.device)
@@ -537,8 +567,16 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
             reading, y_dot = read_outputs(sim, k, z @ CT, z_dot @ CT)
             y = reading.y  # (B, N, p)
             held = None if reading.stamp is None else y
-        step, history = control_step(sim, parts, x, z, z_dot, y, y_dot, tt, history, section=section, timer=timer,
-                                     reading=reading, k=k)
+        try:
+            step, history = control_step(sim, parts, x, z, z_dot, y, y_dot, tt, history, section=section,
+                                         timer=timer, reading=reading, k=k)
+        except MeasurementError as exc:
+            problem = bank.nonfinite_problem()
+            if problem is None:
+                raise
+            raise MeasurementError(f"at t = {t:.3g} s (step {k}) {problem}; or set controller.on_nonfinite="
+                                   "'fallback' to apply the fallback input where the rows are not finite "
+                                   "(counted)") from exc
         result, zhat, zhat_dot = step.result, step.zhat, step.zhat_dot
         margin, objective, h_true, distance = step.margin, step.objective, step.h_true, step.distance
         if step.robust is not None:
@@ -626,6 +664,15 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
             x_next, z_next, zhat_next, inside = parts.integrate(x, z, bank.zhat, u, tt, t_next, z_dot, zhat_dot,
                                                                 held)
             bank.zhat.copy_(zhat_next)
+            if not diverged and not bool(torch.isfinite(zhat_next).all()):
+                problem = (f"at t = {t + cfg.dt:.3g} s (step {k + 1}) "
+                           f"{bank.nonfinite_problem() or 'the observer estimates hold NaN or Inf'}")
+                if controller.config.on_nonfinite == "raise":
+                    raise MeasurementError(f"{problem}; or set controller.on_nonfinite='fallback' to run on "
+                                           "(the fallback input where the rows are not finite, counted)")
+                warnings.warn(f"{problem}; the run goes on (controller.on_nonfinite='fallback') and its "
+                              "estimation errors are NaN", RuntimeWarning, stacklevel=2)
+                diverged = True
         with section("metrics"):
             metrics.update_inside(inside, t)
         x, z = x_next, z_next

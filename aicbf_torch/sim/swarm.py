@@ -54,7 +54,7 @@ from ..dynamics.external import ExternalUAVs
 from ..dynamics.local import LOCAL_MODELS
 from ..exceptions import ConfigError
 from ..modes import ROBUST_MODES
-from ..resources import check_device
+from ..resources import check_resources
 from .closed_loop import ControlStep, Simulation, build_sensor, control_step, differing_setting, prepare, read_outputs
 from .integrators import INTEGRATORS
 from .robust import TrueStateSource
@@ -232,12 +232,15 @@ def batch_swarms(scenarios: Sequence[SwarmConfig]) -> SwarmConfig:
 
 def build_swarm(config: SwarmConfig, *, scenarios: Sequence[SwarmConfig] | None = None) -> Swarm:
     """Build every part of a swarm run (``config.batch`` copies, or one batch entry per ``scenarios``)."""
+    from .closed_loop import check_arguments
+
+    check_arguments(config, scenarios=scenarios)
     if getattr(config, "swarm", None) is None:
         raise ConfigError(f"scenario {config.name!r} is not a swarm scenario; run it with aicbf_torch.sim.simulate")
     if scenarios is not None:
         batch_swarms([config.replace(batch=1), *scenarios])
         config = batch_swarms(scenarios)
-    check_device(config)
+    check_resources(config)
     cfg = config
     dtype, device = cfg.torch_dtype, torch.device(cfg.device)
     tensor = dict(dtype=dtype, device=device)

@@ -410,11 +410,12 @@ def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mappi
     if isinstance(sample_seed, bool) or not isinstance(sample_seed, int):
         raise SweepError(f"{where}sweep.sample_seed = {sample_seed!r}; give an integer")
 
-    # [base]: each key alone, then together
-    for key, value in list(base.items()):
+    # [base]: the settings together, as --set takes them (keys that change together, such as the agents' starts
+    # and goals, are consistent only together)
+    for key in base:
         if key in AXIS_KEYS and AXIS_KEYS[key] != key:
             raise SweepError(f"{where}base.{key}: write the dotted key {AXIS_KEYS[key]!r} in [base]")
-        _apply(base_cfg, {key: value}, f"base.{key}", where)
+    for key, value in list(base.items()):  # each key's name and type alone
         base[key] = _coerce(base_cfg, key, value, f"base.{key}", where)
     base_cfg = _apply(base_cfg, base, "[base]", where)
 

@@ -1,0 +1,106 @@
+"""Run folders that say when their run did not finish.
+
+``aicbf run`` and ``aicbf compare`` write :data:`MARKER` into their folder before the simulation starts and
+remove it when every output is written. A folder that still holds it was stopped (SIGTERM, Ctrl-C, ``kill -9``,
+a crash): its files are partial. The same command may run into it again (the partial files are replaced); a
+different run is refused as for any folder of an earlier run, and ``--overwrite`` replaces either.
+
+:func:`run_until_done` wraps the work: SIGTERM and SIGINT end it with one line on stderr and the exit code
+``128 + signal`` (143, 130), the marker left in place.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import sys
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from .atomic import atomic_write_text
+from .exceptions import Interrupted
+from .outputs import prepare_output_dir
+
+MARKER = "INCOMPLETE"
+"""The file a run folder holds while its run has not finished."""
+
+
+def run_key(command: str, settings: Any) -> str:
+    """A short hash of ``command`` and its ``settings`` (any JSON-able description): one run, one key."""
+    text = json.dumps({"command": command, "settings": settings}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def marked_key(folder: Path) -> str | None:
+    """The run key of the marker in ``folder``, or ``None`` where it holds none (or an unreadable one)."""
+    marker = folder / MARKER
+    if not marker.is_file() or marker.is_symlink():
+        return None
+    try:
+        data = json.loads(marker.read_text(encoding="utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    key = data.get("run") if isinstance(data, dict) else None
+    return key if isinstance(key, str) else None
+
+
+def prepare_run_dir(value: str | Path, key: str, *, overwrite: bool = False) -> Path:
+    """:func:`~aicbf_torch.outputs.prepare_output_dir` of ``value``, where a folder left incomplete by the same run
+    (``key``) is replaced as with ``--overwrite``."""
+    path = Path(value).expanduser()
+    marked = (path / MARKER).is_file() if path.is_dir() and not path.is_symlink() else False
+    if marked and marked_key(path) == key:
+        return prepare_output_dir(value, overwrite=True)
+
+    def owner(folder: Path) -> str:
+        entries = sorted(e.name for e in folder.iterdir())
+        listing = ", ".join(entries[:6]) + (f" and {len(entries) - 6} more" if len(entries) > 6 else "")
+        if marked:
+            return f"the partial files of another run that did not finish ({MARKER}: {listing})"
+        return f"files of an earlier run ({listing})"
+
+    return prepare_output_dir(value, overwrite=overwrite, owner=owner)
+
+
+@contextlib.contextmanager
+def run_until_done(folder: Path, key: str, what: str) -> Iterator[None]:
+    """Mark ``folder`` incomplete for run ``key`` during the block and unmark it when the block ends normally;
+    SIGTERM or SIGINT inside ends the block with one line on stderr naming the folder and raises
+    :class:`~aicbf_torch.exceptions.Interrupted` (exit code ``128 + signal``)."""
+    from .sweeps.runner import stop_on_signals
+
+    marker = folder / MARKER
+    previous_hook = threading.excepthook
+    threading.excepthook = _quiet_writer_errors(previous_hook)
+    try:
+        with stop_on_signals():
+            folder.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(marker, json.dumps({"run": key, "what": what,
+                                                  "note": "this run did not finish; its files are partial"}) + "\n")
+            yield
+    except Interrupted as stop:
+        print(f"aicbf: stopped by signal {stop.signum}: {what} did not finish; {folder} is marked incomplete "
+              f"({MARKER}); run the same command again to redo it", file=sys.stderr)
+        raise
+    except OSError as exc:
+        if not exc.filename:
+            exc.filename = str(folder)  # a write through a stream names no file: name the folder it wrote into
+        raise
+    finally:
+        threading.excepthook = previous_hook
+    marker.unlink(missing_ok=True)
+
+
+def _quiet_writer_errors(previous):
+    """A :func:`threading.excepthook` that leaves out the traceback of a TensorBoard writer thread's ``OSError``
+    (a full disk): the writer raises it again in the main thread, where the run reports it in one line."""
+
+    def hook(args: threading.ExceptHookArgs) -> None:
+        if isinstance(args.exc_value, OSError) and type(args.thread).__name__ == "_AsyncWriterThread":
+            return
+        previous(args)
+
+    return hook
