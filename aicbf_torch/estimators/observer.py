@@ -76,8 +76,10 @@ class ObserverEstimator(Estimator):
         config = type(observer)(**{**observer.to_dict(), "A": kinematic_A(n, self.pos, self.vel), "C": identity,
                                    "H": None, "poles": observer.poles or DEFAULT_POLES,
                                    "reference": "initial_estimate"})
+        template = getattr(bank0.approximator, "template", None)  # a user network: the model learns with it too
         self.bank: ObserverBank = config.build(bank0.batch, bank0.n_agents, dtype=ctx.like.dtype,
-                                               device=ctx.like.device)
+                                               device=ctx.like.device,
+                                               module=None if template is None else template())
         law_config = cfg.law if s.model_alpha is None else dataclasses.replace(cfg.law, alpha=float(s.model_alpha))
         self.law, _ = law_config.build(self.bank, ctx.dt)
         self.z = gaussian_factor(ctx.Mp.shape[0], position_risk(s.risk))  # the priors of p and v

@@ -102,6 +102,24 @@ class ObserverLaw(torch.optim.Optimizer):
         self.sigma = float(sigma)
         self.w_max = None if w_max is None else float(w_max)
         self._rates: torch.Tensor | None = None
+        self.max_step_gain: float | None = None  # set by LawConfig.build for a user network (law.max_step_gain)
+        self.step_gain: float | None = None  # the largest alpha dt law_gain seen (normalised laws)
+        self.least_scale: float | None = None  # the smallest factor the normalisation applied
+
+    @torch.no_grad()
+    def step_scale(self, rate: float) -> torch.Tensor:
+        """``(B, N)``: each agent's factor on this step, ``min(1, max_step_gain / (rate law_gain))`` at the bank's
+        estimates (:meth:`~aicbf_torch.observers.ObserverBank.law_gain`): a normalised gradient step, as normalised
+        LMS takes, so that a network whose gradients are large where the agents are (raw positions of several
+        metres into an unscaled layer) does not overshoot and diverge. Records the largest gain and the least
+        factor."""
+        gain = rate * self.bank.law_gain()
+        gain = torch.where(torch.isfinite(gain), gain, torch.zeros_like(gain))
+        scale = (self.max_step_gain / gain.clamp_min(1e-300)).clamp(max=1.0)
+        largest, least = float(gain.amax()), float(scale.amin())
+        self.step_gain = largest if self.step_gain is None else max(self.step_gain, largest)
+        self.least_scale = least if self.least_scale is None else min(self.least_scale, least)
+        return scale
 
     # -- objective ---------------------------------------------------------------------------
     def evaluate(self, y: torch.Tensor, y_dot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -171,6 +189,7 @@ class ObserverLaw(torch.optim.Optimizer):
         """
         group = self.param_groups[0]
         rate = group["alpha"] * group["dt"]
+        scale = self.step_scale(rate) if self.max_step_gain is not None else None
         params = [q for _, q in self.trainable()]
         zhat = self.bank.zhat
         self._rates = None
@@ -180,6 +199,8 @@ class ObserverLaw(torch.optim.Optimizer):
         for _ in range(group["max_iters"]):
             mask = J > group["delta_th"]  # (B, N)
             grads = self.bank.approximator.vjp(zhat, dJ_dN)
+            if scale is not None:
+                grads = [g * scale.reshape(*scale.shape, *([1] * (g.ndim - 2))).to(g.dtype) for g in grads]
             self._apply(params, grads, mask, rate)
             if self._extra_takes_params:
                 self.extra_update(y, mask, params)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
+from ..exceptions import ConfigError
 from ..observers.bank import ObserverBank
 from ..registry import select_options
 
@@ -33,6 +34,10 @@ class LawConfig:
         derivative_tau: time constant [s] of the ``filtered`` derivative.
         sigma: sigma-modification leak ``theta' = ... - sigma theta`` [1/s] (0: off).
         w_max: projection radius of each agent's parameters, ``|theta_i| <= w_max`` (unset: none).
+        max_step_gain: for a user network (``network=`` a module), the largest per-step gain
+            ``alpha dt lambda_max(C (dN/dtheta) (dN/dtheta)^T C^T)`` the law takes, per agent and step: a larger one
+            scales that agent's step down to it (a normalised gradient step; the step would overshoot beyond 1 and
+            diverge beyond 2). The registered networks keep ``alpha`` as given. Unset: off.
         options: further options of a registered law, by the names its constructor declares.
     """
 
@@ -45,6 +50,7 @@ class LawConfig:
     derivative_tau: float = 0.05
     sigma: float = 0.0
     w_max: float | None = None
+    max_step_gain: float | None = 1.0
     options: dict[str, Any] = field(default_factory=dict)
 
     def build(self, bank: ObserverBank, dt: float):
@@ -59,6 +65,11 @@ class LawConfig:
                                  {k: defaults[k] for k in LAW_SETTINGS}, extra=self.options,
                                  labels={k: f"law.{k}" for k in LAW_SETTINGS}, given=("dt",))
         law = build_law(self.name, bank, dt=dt, **options)
+        if self.max_step_gain is not None and hasattr(bank.approximator, "template"):  # a user network
+            if not (isinstance(self.max_step_gain, (int, float)) and 0 < self.max_step_gain < float("inf")):
+                raise ConfigError(f"law.max_step_gain must be a finite number > 0 or unset, got "
+                                  f"{self.max_step_gain!r}")
+            law.max_step_gain = float(self.max_step_gain)
         extra = select_options("derivative estimator", self.derivative, DERIVATIVES.get(self.derivative), 1,
                                {"tau": self.derivative_tau}, {"tau": defaults["derivative_tau"]},
                                labels={"tau": "law.derivative_tau"})

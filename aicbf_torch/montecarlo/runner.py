@@ -101,9 +101,10 @@ def coerce_overrides(family: str, overrides: Mapping[str, Any]) -> dict[str, Any
     return out
 
 
-def run_chunk(chunk: Chunk) -> list[dict]:
+def run_chunk(chunk: Chunk, network: Callable[[], Any] | None = None) -> list[dict]:
     """Run one chunk (in any process) and return its result rows: the single-agent simulator, or the swarm
-    simulator with the swarm row keys for a swarm family."""
+    simulator with the swarm row keys for a swarm family. ``network`` makes the user network of the observers
+    (see :func:`run_montecarlo`)."""
     import torch
 
     from ..scenarios import get_scenario
@@ -119,6 +120,8 @@ def run_chunk(chunk: Chunk) -> list[dict]:
 
     torch.set_num_threads(1)
     overrides = dict(chunk.overrides)
+    if overrides.pop("observer.user_network", None) is not None and network is None:
+        raise ConfigError("these rows were made with a user network: pass the same network= to run them")
     mode, estimator = split_mode(chunk.mode)
     if estimator is not None:
         overrides["robust.estimator"] = estimator
@@ -127,7 +130,7 @@ def run_chunk(chunk: Chunk) -> list[dict]:
     started = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        result = run(configs[0], scenarios=configs)
+        result = run(configs[0], scenarios=configs, **({} if network is None else {"network": network()}))
     wall = time.perf_counter() - started
     notes = sorted({str(w.message).split(";")[0] for w in caught})
     rows = []
@@ -328,6 +331,7 @@ def run_montecarlo(
     record_every: int = 5,
     on_chunk: Callable[[Chunk, list[dict]], None] | None = None,
     reports: bool = True,
+    network: Callable[[], Any] | None = None,
 ) -> list[dict]:
     """Run ``family`` for every seed and mode; append rows to ``out_dir/results.jsonl``; return one row per
     (seed, mode), including rows a previous run of the same settings wrote there (resumed, not rerun).
@@ -347,6 +351,10 @@ def run_montecarlo(
         record_every: record decimation of each run (metrics use every step).
         reports: on SIGTERM or SIGINT, write the reports of the rows finished so far into ``out_dir`` (a caller
             that writes its own, as a closed-loop ablation does, turns it off).
+        network: a function that makes a fresh user network ``(..., n) -> (..., n)`` for the observers of each
+            batch (as ``simulate(cfg, network=...)`` takes one), e.g. the README's ``make_net``. It runs in this
+            process (``workers = 1``, ``backend = "local"``); its rows are told apart from the shipped network's
+            by the setting ``observer.user_network``, its class and a hash of its architecture.
     """
     from ..modes import split_mode
     from ..scenarios.families import require_family
@@ -383,9 +391,15 @@ def run_montecarlo(
     if chunk_size is not None and (isinstance(chunk_size, bool) or int(chunk_size) != chunk_size or chunk_size < 1):
         raise ConfigError(f"chunk_size must be a positive integer, got {chunk_size!r}")
     overrides = coerce_overrides(family, {**MONTECARLO_DEFAULTS, **(overrides or {})})
+    if network is not None:
+        if workers != 1 or backend != "local":
+            raise ConfigError("a user network runs in this process (worker processes import only the toolkit): "
+                              "run it with workers=1 and backend='local'")
+        overrides["observer.user_network"] = network_tag(network)
     from ..scenarios import get_scenario
 
-    first = get_scenario(family, seed=int(seeds[0]), mode=split_mode(modes[0])[0], T=T, **overrides)  # bad settings
+    settings = {k: v for k, v in overrides.items() if k != "observer.user_network"}
+    first = get_scenario(family, seed=int(seeds[0]), mode=split_mode(modes[0])[0], T=T, **settings)  # bad settings
     if backend == "local" and workers > 1:
         workers = _workers_that_fit(first, workers, chunk_size or max(1, min(250, math.ceil(len(seeds) / workers))),
                                     len(seeds))
@@ -411,7 +425,7 @@ def run_montecarlo(
                     _run_ray(chunks, workers, record)
                 elif workers == 1 or len(chunks) <= 1:
                     for chunk in chunks:
-                        record(chunk, run_chunk(chunk))
+                        record(chunk, run_chunk(chunk, network))
                 else:
                     _run_local(chunks, workers, record)
         except Interrupted as stop:
@@ -429,6 +443,19 @@ def run_montecarlo(
                           + f"  # stopped by signal {stopped.signum} after {len(rows)} of {len(wanted)} rows")
         raise Interrupted(stopped.signum, rows) from None
     return rows
+
+
+def network_tag(network: Callable[[], Any]) -> str:
+    """``module.Class:hash`` of the network ``network()`` makes (its class and a hash of its printed
+    architecture): the setting that tells its Monte Carlo rows apart."""
+    from torch import nn
+
+    module = network()
+    if not isinstance(module, nn.Module):
+        raise ConfigError(f"network must be a function returning a torch.nn.Module (e.g. the README's make_net), "
+                          f"and it returned a {type(module).__name__}")
+    digest = hashlib.sha256(repr(module).encode()).hexdigest()[:8]
+    return f"{type(module).__module__}.{type(module).__qualname__}:{digest}"
 
 
 def seeds_text(seeds: Sequence[int]) -> str:

@@ -10,6 +10,7 @@ per agent.
 from __future__ import annotations
 
 import copy
+import functools
 import math
 
 import torch
@@ -247,6 +248,21 @@ class StackedModule(Approximator):
         for k, (_, buf) in enumerate(module.named_buffers()):
             self.register_buffer(f"user_buffer_{k}", buf.detach().clone())
         self.user_class = f"{type(module).__module__}.{type(module).__qualname__}"
+
+    def template(self) -> nn.Module:
+        """A fresh copy of the user's module holding the weights of the first scenario's first agent (its
+        initial weights until a law has stepped): what another bank of this network starts from."""
+        module = copy.deepcopy(self.base)
+        like = self.stacked[0] if len(self.stacked) else next(iter(self.buffers()), torch.zeros(()))
+        module = module.to_empty(device=like.device)
+        with torch.no_grad():
+            for name, p in zip(self._names, self.stacked, strict=True):
+                target = functools.reduce(getattr, name.split("."), module)
+                target.copy_(p[0, 0])
+            for k, name in enumerate(self._buffer_names):
+                target = functools.reduce(getattr, name.split("."), module)
+                target.copy_(getattr(self, f"user_buffer_{k}"))
+        return module
 
     def forward(self, zhat: torch.Tensor) -> torch.Tensor:
         B, N, n = zhat.shape

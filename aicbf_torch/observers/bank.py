@@ -171,6 +171,23 @@ class ObserverBank(nn.Module):
         """``|W_i|`` per scenario and agent, ``(B, N)``."""
         return self.approximator.weight_norms()
 
+    def law_gain(self, zhat: torch.Tensor | None = None) -> torch.Tensor:
+        """``(B, N)``: the largest eigenvalue of ``C (dN/dtheta) (dN/dtheta)^T C^T`` at ``zhat`` (default the bank's
+        estimates), the network's gradient scale as the output-error laws see it: one gradient step of rate
+        ``alpha dt`` on ``J = |e|^2 / 2`` scales the error along its top direction by ``1 - alpha dt law_gain``,
+        so the step overshoots beyond ``alpha dt law_gain = 1`` and diverges beyond 2."""
+        zhat = (self.zhat if zhat is None else zhat).detach()
+        B, N, n = zhat.shape
+        rows = []
+        for j in range(n):
+            unit = torch.zeros_like(zhat)
+            unit[..., j] = 1.0
+            grads = self.approximator.vjp(zhat, unit)
+            rows.append(torch.cat([g.reshape(B, N, -1) for g in grads if g is not None], dim=-1))
+        jac = torch.stack(rows, dim=-2)  # (B, N, n, P): dN_j / dtheta
+        gram = self.C @ (jac @ jac.transpose(-1, -2)) @ self.C.T  # (B, N, p, p)
+        return torch.linalg.eigvalsh(gram).amax(-1)
+
     # -- checks ------------------------------------------------------------------------------
     def nonfinite_problem(self, zhat: torch.Tensor | None = None) -> str | None:
         """What is not finite in the observers at ``zhat (B, N, n)`` (default the bank's estimates): the
@@ -191,7 +208,7 @@ class ObserverBank(nn.Module):
                 at = f" (scenario {where[0]}, agent {where[1]})" if value.dim() >= 2 and len(where) >= 2 else ""
                 return (f"the observer's {what.removeprefix('its ')} hold NaN or Inf{at}; network {network}: check "
                         "its forward for a division, log or sqrt that can fail, or slow the law (a smaller "
-                        "law.alpha, law.sigma > 0 or law.w_max)")
+                        "law.alpha, law.max_step_gain, law.sigma > 0 or law.w_max)")
         return None
 
     def check_measurement(self, y: torch.Tensor) -> None:

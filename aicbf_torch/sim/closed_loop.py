@@ -129,6 +129,21 @@ def check_arguments(config: object, *, network: object = None, bank: object = No
                               "each with get_scenario(family, seed=s)")
 
 
+def check_start_stability(bank: ObserverBank) -> None:
+    """Refuse a user network whose observer is unstable at the initial estimates: the largest real part of the
+    eigenvalues of its linearisation ``A_c + dN/dzhat`` is positive, so the estimates run away before any
+    learning (an untrained network should start at or near ``N = 0``)."""
+    eig = torch.linalg.eigvals(bank.field_jacobian(bank.zhat).detach()).real.amax(-1)  # (B, N)
+    worst = float(eig.amax())
+    if worst > 0:
+        b, i = divmod(int(eig.argmax()), eig.shape[1])
+        network = getattr(bank.approximator, "user_class", type(bank.approximator).__name__)
+        raise ConfigError(f"the observer with network {network} is unstable at its initial estimates: A_c + "
+                          f"dN/dzhat has an eigenvalue with real part {worst:.3g} 1/s > 0 (scenario {b}, agent {i}), "
+                          "so its estimates run away before any learning; start the network at N = 0 (zero its "
+                          "last layer, as the README's recipe does) or scale its output down")
+
+
 def build_simulation(
     config: ScenarioConfig,
     *,
@@ -183,6 +198,8 @@ def build_simulation(
     zhat0 = z0 + offsets
     if bank is None:
         bank = config.build_observers(zhat0=zhat0, module=network)
+        if network is not None:
+            check_start_stability(bank)
     else:
         bank = bank.to(**tensor)
         if (bank.batch, bank.n_agents) != (B, N):
@@ -707,6 +724,15 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
         summary["nonfinite_rows_steps"] = int(count)
         summary["implausible_input_steps"] = int(wild)
         summary["implausible_fallback_steps"] = int(held)
+    laws = {"observer": sim.law}
+    if parts.robust is not None:
+        laws["model"] = getattr(getattr(getattr(parts.robust, "path", None), "estimator", None), "law", None)
+    normalised = {name: {"alpha": law.param_groups[0]["alpha"], "max_step_gain": law.max_step_gain,
+                         "largest_step_gain": law.step_gain, "least_scale": law.least_scale}
+                  for name, law in laws.items() if law is not None and getattr(law, "step_gain", None) is not None}
+    if normalised:
+        for summary in summaries:
+            summary["law_step_gain"] = normalised
     if parts.robust is not None and getattr(parts.robust, "sampled", False):
         checked = {name: rate.nanmean(-1).tolist() for name, rate in parts.robust.path.calibrator.miss_rate().items()}
         for b, summary in enumerate(summaries):
