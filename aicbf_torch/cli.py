@@ -579,7 +579,8 @@ class _Parser(argparse.ArgumentParser):
     """An argument parser whose errors are one ``aicbf: error:`` line naming the command and its ``--help``."""
 
     def error(self, message: str) -> NoReturn:
-        self.exit(2, f"aicbf: error: {self.prog}: {message}; see {self.prog} --help\n")
+        where = "" if self.prog == "aicbf" else f"{self.prog}: "
+        self.exit(2, f"aicbf: error: {where}{message}; see {self.prog} --help\n")
 
 
 def _value_options(parser: argparse.ArgumentParser) -> set[str]:
@@ -595,15 +596,16 @@ def _value_options(parser: argparse.ArgumentParser) -> set[str]:
 
 
 def _join_dash_values(argv: list[str], options: set[str]) -> list[str]:
-    """``--seeds -1:3`` as ``--seeds=-1:3``: argparse takes a value that starts with ``-`` and is no plain negative
-    number for an option, and would say that ``--seeds`` expects an argument instead of what is wrong with it."""
+    """``--seeds -1:3`` as ``--seeds=-1:3``: argparse takes a value that starts with a single ``-`` and is no plain
+    negative number for an option, and would say that ``--seeds`` expects an argument instead of what is wrong
+    with it. A token starting with ``--`` is never joined (it is an option, or a mistake argparse names)."""
     joined: list[str] = []
     i = 0
     while i < len(argv):
         token = argv[i]
         after = argv[i + 1] if i + 1 < len(argv) else None
-        if (token in options and after is not None and after.startswith("-") and after != "--"
-                and after.split("=", 1)[0] not in options and after not in ("-h", "--help")):
+        if (token in options and after is not None and after.startswith("-") and not after.startswith("--")
+                and after not in ("-", "-h")):
             joined.append(f"{token}={after}")
             i += 2
             continue
@@ -720,4 +722,5 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     warnings.simplefilter("default")
+    warnings.simplefilter("ignore", ResourceWarning)  # a file an interrupted import left open says nothing to a user
     sys.exit(main())

@@ -3,7 +3,8 @@
 ``aicbf run`` and ``aicbf compare`` write :data:`MARKER` into their folder before the simulation starts and
 remove it when every output is written. A folder that still holds it was stopped (SIGTERM, Ctrl-C, ``kill -9``,
 a crash): its files are partial. The same command may run into it again (the partial files are replaced); a
-different run is refused as for any folder of an earlier run, and ``--overwrite`` replaces either.
+different run is refused as for any folder of an earlier run, and ``--overwrite`` replaces either. The marker
+names the process that wrote it: a folder whose run is still going is refused even to the same command.
 
 :func:`run_until_done` wraps the work: SIGTERM and SIGINT end it with one line on stderr and the exit code
 ``128 + signal`` (143, 130), the marker left in place.
@@ -14,13 +15,14 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import os
 import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from .atomic import atomic_write_text
+from .atomic import _host_tag, _process_alive, atomic_write_text
 from .exceptions import Interrupted
 from .outputs import prepare_output_dir
 
@@ -34,8 +36,9 @@ def run_key(command: str, settings: Any) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
 
-def marked_key(folder: Path) -> str | None:
-    """The run key of the marker in ``folder``, or ``None`` where it holds none (or an unreadable one)."""
+def read_marker(folder: Path) -> dict[str, Any] | None:
+    """The marker in ``folder`` (``run``: the run key, ``host`` and ``pid``: the process that wrote it), or ``None``
+    where it holds none or an unreadable one."""
     marker = folder / MARKER
     if not marker.is_file() or marker.is_symlink():
         return None
@@ -43,22 +46,35 @@ def marked_key(folder: Path) -> str | None:
         data = json.loads(marker.read_text(encoding="utf-8"))
     except (OSError, ValueError, UnicodeDecodeError):
         return None
-    key = data.get("run") if isinstance(data, dict) else None
-    return key if isinstance(key, str) else None
+    return data if isinstance(data, dict) and isinstance(data.get("run"), str) else None
+
+
+def _running(marker: dict[str, Any]) -> bool:
+    """Whether the process that wrote ``marker`` may still be running (on another host: assume it is)."""
+    pid = marker.get("pid")
+    if marker.get("host") != _host_tag() or isinstance(pid, bool) or not isinstance(pid, int):
+        return True
+    return _process_alive(pid)
 
 
 def prepare_run_dir(value: str | Path, key: str, *, overwrite: bool = False) -> Path:
     """:func:`~aicbf_torch.outputs.prepare_output_dir` of ``value``, where a folder left incomplete by the same run
-    (``key``) is replaced as with ``--overwrite``."""
+    (``key``) whose process has ended is replaced as with ``--overwrite``, and a folder holding only a marker counts
+    as empty. A run still writing into the folder is never disturbed."""
     path = Path(value).expanduser()
-    marked = (path / MARKER).is_file() if path.is_dir() and not path.is_symlink() else False
-    if marked and marked_key(path) == key:
-        return prepare_output_dir(value, overwrite=True)
+    usable = path.is_dir() and not path.is_symlink()
+    marker = read_marker(path) if usable else None
+    if marker is not None and not _running(marker):
+        entries = [e.name for e in path.iterdir()]
+        if marker["run"] == key or entries == [MARKER]:
+            return prepare_output_dir(value, overwrite=True)
 
     def owner(folder: Path) -> str:
         entries = sorted(e.name for e in folder.iterdir())
         listing = ", ".join(entries[:6]) + (f" and {len(entries) - 6} more" if len(entries) > 6 else "")
-        if marked:
+        if marker is not None and _running(marker):
+            return f"a run that is still writing into it ({MARKER}: process {marker.get('pid')})"
+        if marker is not None:
             return f"the partial files of another run that did not finish ({MARKER}: {listing})"
         return f"files of an earlier run ({listing})"
 
@@ -70,7 +86,7 @@ def run_until_done(folder: Path, key: str, what: str) -> Iterator[None]:
     """Mark ``folder`` incomplete for run ``key`` during the block and unmark it when the block ends normally;
     SIGTERM or SIGINT inside ends the block with one line on stderr naming the folder and raises
     :class:`~aicbf_torch.exceptions.Interrupted` (exit code ``128 + signal``)."""
-    from .sweeps.runner import stop_on_signals
+    from .sweeps.runner import raise_if_stopped, stop_on_signals
 
     marker = folder / MARKER
     previous_hook = threading.excepthook
@@ -78,9 +94,10 @@ def run_until_done(folder: Path, key: str, what: str) -> Iterator[None]:
     try:
         with stop_on_signals():
             folder.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(marker, json.dumps({"run": key, "what": what,
+            atomic_write_text(marker, json.dumps({"run": key, "what": what, "host": _host_tag(), "pid": os.getpid(),
                                                   "note": "this run did not finish; its files are partial"}) + "\n")
             yield
+            raise_if_stopped()  # a signal whose exception a foreign library swallowed still stops the run
     except Interrupted as stop:
         print(f"aicbf: stopped by signal {stop.signum}: {what} did not finish; {folder} is marked incomplete "
               f"({MARKER}); run the same command again to redo it", file=sys.stderr)

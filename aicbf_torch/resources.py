@@ -108,8 +108,12 @@ FIGURES_BYTES = 10 * 10**6
 
 def estimate_output_bytes(cfg: ScenarioConfig, *, figures: bool = True, tensorboard: bool = True) -> int:
     """An estimate of the bytes one run of ``cfg`` writes into its folder (events, figures, summary)."""
+    from .experiment import MAX_EVENT_SCENARIOS
+
     record = estimate_bytes(cfg).record
-    return TENSORBOARD_PER_RECORD_BYTE * record * bool(tensorboard) + FIGURES_BYTES * bool(figures) + 10**6
+    written = min(int(cfg.batch), MAX_EVENT_SCENARIOS) / int(cfg.batch)  # events of the first scenarios only
+    events = int(TENSORBOARD_PER_RECORD_BYTE * record * written)
+    return events * bool(tensorboard) + FIGURES_BYTES * bool(figures) + 10**6
 
 
 def check_free_space(folder: os.PathLike | str, needed: int, what: str = "the run",

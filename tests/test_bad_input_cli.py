@@ -519,3 +519,26 @@ def test_local_workers_are_capped_by_the_memory_they_need(tmp_path, monkeypatch)
     with pytest.warns(UserWarning, match=r"workers = 4 would need about .* is available; running 2"):
         rows = run_montecarlo("random-2", [0, 1], ["none"], tmp_path / "mc", T=0.05, workers=4, chunk_size=1)
     assert len(rows) == 2
+
+
+def test_a_seed_beyond_64_bits_runs(tmp_path):
+    """``--seed`` takes any non-negative integer: the batch jitter and the random families draw from it."""
+    for scenario in ("paper", "random"):
+        out = tmp_path / scenario
+        assert main(["run", scenario, "--seed", "1180591620717411303424", "--batch", "2", "--T", "0.05", "--quiet",
+                     "--no-figures", "--no-tensorboard", "--out", str(out)]) == 0
+        assert json.loads((out / "summary.json").read_text())
+
+
+def test_an_option_after_a_value_option_stays_an_option(tmp_path, capsys):
+    """Only a value starting with a single '-' is joined to its option: ``--out --overwrite`` is the mistake
+    argparse names, never a folder called ``--overwrite``."""
+    from aicbf_torch.cli import _join_dash_values, _value_options, build_parser
+
+    options = _value_options(build_parser())
+    assert _join_dash_values(["run", "paper", "--out", "--overwrite"], options) == ["run", "paper", "--out",
+                                                                                  "--overwrite"]
+    assert _join_dash_values(["montecarlo", "random", "--seeds", "-1:3"], options)[-1] == "--seeds=-1:3"
+    with pytest.raises(SystemExit):
+        main(["run", "paper", "--out", "--overwrite"])
+    assert "--out: expected one argument" in one_error_line(capsys)

@@ -104,12 +104,19 @@ class _TurnsNaN(torch.nn.Module):
         return out * float("nan") if self.calls > self.after else out
 
 
-@pytest.mark.parametrize("mode", ["aicbf", "none"])
+@pytest.mark.parametrize("mode", ["aicbf", "cbf"])
 def test_an_observer_network_that_turns_nan_is_named_not_the_barrier(mode):
-    with pytest.raises(MeasurementError, match=r"at t = .* the observer's estimates zhat hold NaN or Inf .*"
+    with pytest.raises(MeasurementError, match=r"at t = .* the observer's (estimates|weights) .* hold NaN or Inf .*"
                                                r"network .*_TurnsNaN") as caught:
         simulate(get_scenario("paper", T=0.5, mode=mode), network=_TurnsNaN())
     assert "barrier" not in str(caught.value).split("network")[0]
+
+
+@pytest.mark.parametrize("mode", ["none", "oracle"])
+def test_a_nan_observer_in_a_mode_whose_rows_do_not_read_it_is_warned_and_the_run_ends(mode):
+    with pytest.warns(RuntimeWarning, match=rf"network .*_TurnsNaN.*the rows of mode '{mode}' do not read"):
+        result = simulate(get_scenario("paper", T=0.3, mode=mode), network=_TurnsNaN())
+    assert result.record.t.shape[0] > 1
 
 
 def test_with_the_fallback_a_nan_observer_is_warned_once_and_the_run_ends():

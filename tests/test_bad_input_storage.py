@@ -602,10 +602,24 @@ def test_a_signal_during_run_or_compare_is_one_line_and_leaves_the_folder_marked
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 128 + signum, err[-3000:]
-    lines = [line for line in err.splitlines() if line.strip()]
+    assert "Traceback" not in err, err[-3000:]
+    lines = [line for line in err.splitlines() if line.startswith("aicbf:")]  # the run's warnings aside
     assert len(lines) == 1 and lines[0].startswith(f"aicbf: stopped by signal {int(signum)}"), err[-3000:]
     assert str(out) in lines[0] and "marked incomplete" in lines[0]
     assert (out / MARKER).is_file()
+
+
+def _dead_pid() -> int:
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def _mark_dead(folder: Path) -> None:
+    from aicbf_torch.incomplete import MARKER
+
+    marker = json.loads((folder / MARKER).read_text())
+    (folder / MARKER).write_text(json.dumps({**marker, "pid": _dead_pid()}))
 
 
 def test_an_incomplete_folder_is_redone_by_the_same_run_and_refused_to_another(tmp_path, capsys):
@@ -618,6 +632,10 @@ def test_an_incomplete_folder_is_redone_by_the_same_run_and_refused_to_another(t
         (out / "partial.txt").write_text("half")
         raise RuntimeError("crashed")
     assert (out / MARKER).is_file()
+    # the marker names this (live) process: even the same run is refused while it may still be writing
+    with pytest.raises(ConfigError, match="a run that is still writing into it"):
+        prepare_run_dir(out, key)
+    _mark_dead(out)
     with pytest.raises(ConfigError, match="partial files of another run that did not finish"):
         prepare_run_dir(out, run_key("run", {"T": 2}))
     assert (out / "partial.txt").exists()  # refused: nothing removed
@@ -627,6 +645,18 @@ def test_an_incomplete_folder_is_redone_by_the_same_run_and_refused_to_another(t
             "--out", str(tmp_path / "done")]
     assert main(argv) == 0
     assert not (tmp_path / "done" / MARKER).exists() and (tmp_path / "done" / "summary.json").exists()
+
+
+def test_a_folder_holding_only_the_marker_of_a_failed_run_takes_any_run(tmp_path):
+    from aicbf_torch.incomplete import MARKER, prepare_run_dir, run_key, run_until_done
+
+    out = tmp_path / "out"
+    with pytest.raises(RuntimeError), run_until_done(out, run_key("run", {"T": 1}), "a run"):
+        raise RuntimeError("failed before writing anything")
+    assert [p.name for p in out.iterdir()] == [MARKER]
+    _mark_dead(out)
+    assert prepare_run_dir(out, run_key("run", {"T": 2})) == out
+    assert not any(out.iterdir())
 
 
 @pytest.mark.parametrize("command", ["run", "compare"])
@@ -683,6 +713,17 @@ def test_a_failed_export_keeps_the_file_it_would_replace(tmp_path, monkeypatch, 
         export_observer(REPO / "checkpoints" / "paper.safetensors", out, fmt)
     assert out.read_bytes() == b"the user's earlier export"
     assert [p.name for p in tmp_path.iterdir()] == [out.name]  # no temporary file left
+
+
+def test_an_export_names_its_archive_after_its_file(tmp_path):
+    import zipfile
+
+    from aicbf_torch.checkpoints import export_observer
+
+    out = tmp_path / "obs.pt2"
+    export_observer(REPO / "checkpoints" / "paper.safetensors", out)
+    assert {name.split("/")[0] for name in zipfile.ZipFile(out).namelist()} == {"obs"}
+    assert [p.name for p in tmp_path.iterdir()] == ["obs.pt2"]
 
 
 def test_an_export_without_room_is_refused_before_writing(tmp_path, monkeypatch):

@@ -138,3 +138,41 @@ def test_sweep_files_of_random_bytes_give_only_project_errors(data, tmp_path_fac
 def test_deeply_nested_values_are_refused(item):
     with pytest.raises(ConfigError):
         get_scenario("paper", **_parse_sets([item]))
+
+
+SWARM_KEYS = _keys(get_scenario("swarm-circle-2"))
+SWARM_ITEM = st.one_of(st.builds(lambda k, v: f"{k}={v}", st.sampled_from(SWARM_KEYS), JSON_VALUE_TEXT), ITEM)
+
+
+@FAST
+@given(items=st.lists(SWARM_ITEM, min_size=1, max_size=3))
+def test_swarm_set_items_give_a_swarm_config_or_a_config_error(items):
+    """The swarm settings (``swarm.*`` and the rest) as ``--set`` takes them: a valid swarm config or one
+    :class:`ConfigError`, never another exception."""
+    from aicbf_torch.scenarios.swarm import SwarmConfig
+
+    try:
+        overrides = _parse_sets(items)
+        cfg = get_scenario("swarm-circle-2", **overrides)
+    except ConfigError:
+        return
+    assert isinstance(cfg, SwarmConfig) and cfg.n_controlled >= 1
+
+
+API_ARGUMENT = st.one_of(VALUE, st.none(), st.sampled_from([object(), print, b"bytes", 3 + 4j, range(3)]))
+
+
+@SLOW
+@given(config=API_ARGUMENT, keyword=st.sampled_from(["network", "bank", "scenarios", None]), value=API_ARGUMENT)
+def test_the_public_api_refuses_any_argument_of_the_wrong_type_by_name(config, keyword, value):
+    """``simulate`` and ``simulate_swarm`` given a non-config, or a config with a wrong ``network``, ``bank`` or
+    ``scenarios``: a :class:`ConfigError` naming what is expected, before any work."""
+    from aicbf_torch.sim.closed_loop import simulate
+    from aicbf_torch.sim.swarm import simulate_swarm
+
+    for run in (simulate, simulate_swarm):
+        with pytest.raises(ConfigError, match="must be|is a"):
+            run(config)
+    if keyword is not None and value is not None:
+        with pytest.raises(ConfigError, match=f"{keyword}"):
+            simulate(get_scenario("paper", T=0.05), **{keyword: value})

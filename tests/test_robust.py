@@ -126,9 +126,12 @@ def test_an_unstable_observer_is_named_in_the_summary_and_in_one_line_of_the_run
     with torch.no_grad():  # N(zhat) = 10 zhat: A_c + dN/dzhat has eigenvalues near +7 /s
         net.weight.copy_(10.0 * torch.eye(4, dtype=torch.float64))
         net.bias.zero_()
+    cfg = get_scenario("paper/full-output", T=0.1, **{"law.alpha": 1e-6})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        summary = simulate(get_scenario("paper/full-output", T=0.1, **{"law.alpha": 1e-6}), network=net).summary
+        # given as network=, such an observer is refused before the run (test_user_observers.py); a ready bank
+        # (a checkpoint, a bank trained elsewhere) runs, and the run names it
+        summary = simulate(cfg, bank=cfg.build_observers(module=net)).summary
     assert summary["unstable_observers"] == ["UAV-1", "UAV-2", "UAV-3", "UAV-4"]
     assert min(summary["observer_max_real_eig"]) > 0
     (line,) = [x for x in health_lines(summary) if x.startswith("unstable observer")]

@@ -261,3 +261,12 @@ def test_a_base_that_changes_the_agent_count_consistently_is_checked_as_a_whole(
     assert all(len(run.overrides["external.z0"]) == 3 for run in sweep.runs)
     with pytest.raises(SweepError, match=r"\[base\]: external.swirl lists 2 values for 3 external agents"):
         parse_sweep(tomllib.loads(doc.replace(GAINS_1, "")), source="n3.toml")
+
+
+def test_the_configuration_hash_of_a_shipped_scenario_is_stable():
+    """Settings added later leave the ids of older sweep runs as they were (a changed id reruns every
+    configuration of an existing sweep folder instead of resuming it)."""
+    from aicbf_torch.scenarios import get_scenario
+    from aicbf_torch.sweeps.spec import config_hash
+
+    assert config_hash(get_scenario("paper")) == "1935d82040592397"

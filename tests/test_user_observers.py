@@ -19,6 +19,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:C of shape", "ignore:the QP's in
 
 
 def linear_net() -> nn.Module:
+    torch.manual_seed(0)
     return nn.Linear(4, 4).double()
 
 
@@ -114,3 +115,16 @@ def test_a_montecarlo_of_a_user_network_runs_in_process_and_keeps_its_rows_apart
     assert len(lines) == 4 and all(json.loads(line)["metrics"] for line in lines)
     with pytest.raises(ConfigError, match="workers=1"):
         run_montecarlo("random-2", [0, 1], ["aicbf"], tmp_path / "w", T=0.1, network=linear_net, workers=2)
+    with pytest.raises(ConfigError, match="different weights on two calls"):
+        run_montecarlo("random-2", [0, 1], ["aicbf"], tmp_path / "u", T=0.1, network=lambda: nn.Linear(4, 4))
+
+
+def test_the_tag_of_a_user_network_follows_its_weights():
+    from aicbf_torch.montecarlo.runner import network_tag
+
+    def zeroed() -> nn.Module:
+        net = linear_net()
+        nn.init.zeros_(net.weight)
+        return net
+
+    assert network_tag(linear_net) == network_tag(linear_net) != network_tag(zeroed)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -116,8 +117,10 @@ def export_observer(
     check_free_space(out.parent, EXPORT_FACTOR * weights + EXPORT_BASE_BYTES, what=f"the {fmt} export",
                      fix="export a smaller bank")
     program = _torch_export(rates, inputs) if fmt == "torch-export" else None
-    temp = out.parent / temp_name(out.name)
+    folder = out.parent / temp_name(out.name)  # a private folder beside out: the file keeps its own name in it
+    temp = folder / out.name
     try:
+        folder.mkdir()
         if program is not None:
             try:
                 torch.export.save(program, temp, extra_files={"signature.json": json.dumps(asdict(sig))})
@@ -128,7 +131,7 @@ def export_observer(
             _onnx_export(rates, inputs, temp, out)
         os.replace(temp, out)  # a file of that name is replaced only by a complete export
     finally:
-        temp.unlink(missing_ok=True)
+        shutil.rmtree(folder, ignore_errors=True)
     return sig
 
 

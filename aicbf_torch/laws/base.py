@@ -102,23 +102,32 @@ class ObserverLaw(torch.optim.Optimizer):
         self.sigma = float(sigma)
         self.w_max = None if w_max is None else float(w_max)
         self._rates: torch.Tensor | None = None
-        self.max_step_gain: float | None = None  # set by LawConfig.build for a user network (law.max_step_gain)
-        self.step_gain: float | None = None  # the largest alpha dt law_gain seen (normalised laws)
-        self.least_scale: float | None = None  # the smallest factor the normalisation applied
+        self.max_step_gain: float | None = None  # see normalise()
+        self.step_gain: torch.Tensor | None = None  # (B,) the largest raw per-step gain seen per scenario
+        self.least_scale: torch.Tensor | None = None  # (B,) the smallest factor the normalisation applied
+
+    def normalise(self, max_step_gain: float) -> None:
+        """From now on scale each agent's step so that its gain ``rate law_gain`` stays at most ``max_step_gain``
+        (:meth:`step_scale`); ``LawConfig.build`` turns it on for a user network (``law.max_step_gain``)."""
+        like = self.bank.zhat
+        self.max_step_gain = float(max_step_gain)
+        self.step_gain = torch.zeros(self.bank.batch, dtype=like.dtype, device=like.device)
+        self.least_scale = torch.ones(self.bank.batch, dtype=like.dtype, device=like.device)
 
     @torch.no_grad()
     def step_scale(self, rate: float) -> torch.Tensor:
         """``(B, N)``: each agent's factor on this step, ``min(1, max_step_gain / (rate law_gain))`` at the bank's
-        estimates (:meth:`~aicbf_torch.observers.ObserverBank.law_gain`): a normalised gradient step, as normalised
-        LMS takes, so that a network whose gradients are large where the agents are (raw positions of several
-        metres into an unscaled layer) does not overshoot and diverge. Records the largest gain and the least
-        factor."""
+        estimates (:meth:`~aicbf_torch.observers.ObserverBank.law_gain`), 0 where the gain is not finite: a
+        normalised gradient step, as normalised LMS takes, so that a network whose gradients are large where the
+        agents are (raw positions of several metres into an unscaled layer) does not overshoot and diverge. Folds
+        the largest raw gain and the least factor per scenario into :attr:`step_gain` and :attr:`least_scale`."""
         gain = rate * self.bank.law_gain()
-        gain = torch.where(torch.isfinite(gain), gain, torch.zeros_like(gain))
-        scale = (self.max_step_gain / gain.clamp_min(1e-300)).clamp(max=1.0)
-        largest, least = float(gain.amax()), float(scale.amin())
-        self.step_gain = largest if self.step_gain is None else max(self.step_gain, largest)
-        self.least_scale = least if self.least_scale is None else min(self.least_scale, least)
+        finite = torch.isfinite(gain)
+        scale = torch.where(finite, (self.max_step_gain / gain.clamp_min(1e-300)).clamp(max=1.0),
+                            torch.zeros_like(gain))
+        largest = torch.where(finite, gain, torch.full_like(gain, float("inf"))).amax(-1)
+        torch.maximum(self.step_gain, largest.to(self.step_gain.dtype), out=self.step_gain)
+        torch.minimum(self.least_scale, scale.amin(-1).to(self.least_scale.dtype), out=self.least_scale)
         return scale
 
     # -- objective ---------------------------------------------------------------------------

@@ -34,7 +34,7 @@ class LawConfig:
         derivative_tau: time constant [s] of the ``filtered`` derivative.
         sigma: sigma-modification leak ``theta' = ... - sigma theta`` [1/s] (0: off).
         w_max: projection radius of each agent's parameters, ``|theta_i| <= w_max`` (unset: none).
-        max_step_gain: for a user network (``network=`` a module), the largest per-step gain
+        max_step_gain: for a user network (``network=`` a module) under the paper's law, the largest per-step gain
             ``alpha dt lambda_max(C (dN/dtheta) (dN/dtheta)^T C^T)`` the law takes, per agent and step: a larger one
             scales that agent's step down to it (a normalised gradient step; the step would overshoot beyond 1 and
             diverge beyond 2). The registered networks keep ``alpha`` as given. Unset: off.
@@ -64,12 +64,15 @@ class LawConfig:
         options = select_options("law", self.name, LAWS.get(self.name), 1, shared,
                                  {k: defaults[k] for k in LAW_SETTINGS}, extra=self.options,
                                  labels={k: f"law.{k}" for k in LAW_SETTINGS}, given=("dt",))
+        gain = self.max_step_gain
+        if gain is not None and (isinstance(gain, bool) or not isinstance(gain, (int, float))
+                                 or not 0 < gain < float("inf")):
+            raise ConfigError(f"law.max_step_gain must be a finite number > 0 or unset, got {gain!r}")
         law = build_law(self.name, bank, dt=dt, **options)
-        if self.max_step_gain is not None and hasattr(bank.approximator, "template"):  # a user network
-            if not (isinstance(self.max_step_gain, (int, float)) and 0 < self.max_step_gain < float("inf")):
-                raise ConfigError(f"law.max_step_gain must be a finite number > 0 or unset, got "
-                                  f"{self.max_step_gain!r}")
-            law.max_step_gain = float(self.max_step_gain)
+        from .paper import PaperLaw
+
+        if gain is not None and hasattr(bank.approximator, "template") and isinstance(law, PaperLaw):
+            law.normalise(gain)  # a user network under the output-error law: its step is normalised
         extra = select_options("derivative estimator", self.derivative, DERIVATIVES.get(self.derivative), 1,
                                {"tau": self.derivative_tau}, {"tau": defaults["derivative_tau"]},
                                labels={"tau": "law.derivative_tau"})

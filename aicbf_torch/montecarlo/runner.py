@@ -35,7 +35,7 @@ ROW_KEYS = (
     "time_to_goal", "goal_blocked_by", "own_barrier_negative_steps", "psi_negative_steps", "margin_validity",
     "margin_validity_full_state", "bound_validity", "qp_failures", "cbf_relaxed_steps", "nonfinite_rows_steps",
     "max_delta", "est_error_rms", "observer_max_real_eig", "velocity_rmse", "acceleration_rmse",
-    "implausible_input_steps", "implausible_fallback_steps", "max_goal_distance",
+    "implausible_input_steps", "implausible_fallback_steps", "max_goal_distance", "law_step_gain",
 )
 """The summary keys kept per (seed, mode) in ``results.jsonl``."""
 
@@ -277,21 +277,29 @@ WORKER_BASE_BYTES = 450 * 10**6
 400 MB)."""
 
 
-def _workers_that_fit(cfg: Any, workers: int, chunk: int, seeds: int) -> int:
-    """``workers``, or fewer (with a warning) where that many worker processes, each holding one batch of
-    ``chunk`` scenarios of ``cfg``, would not fit in the memory available."""
+def _workers_that_fit(cfg: Any, workers: int, chunk_size: int | None, seeds: int) -> int:
+    """``workers``, or fewer (with a warning) where that many worker processes, each holding one batch of scenarios
+    of ``cfg`` (``chunk_size``, or the seeds split over the workers, which grows as the workers fall), would not
+    fit in the memory available."""
     from ..resources import available_memory, estimate_bytes, format_bytes
 
     available = available_memory()
     if available is None:
         return workers
-    per_worker = WORKER_BASE_BYTES + estimate_bytes(cfg.replace(batch=min(chunk, seeds))).total
-    fit = max(1, int(available // per_worker))
-    if fit >= workers:
+
+    def per_worker(count: int) -> tuple[int, int]:
+        batch = min(chunk_size or max(1, min(250, math.ceil(seeds / count))), seeds)
+        return batch, WORKER_BASE_BYTES + estimate_bytes(cfg.replace(batch=batch)).total
+
+    fit = workers
+    while fit > 1 and fit * per_worker(fit)[1] > available:
+        fit -= 1
+    if fit == workers:
         return workers
-    warnings.warn(f"workers = {workers} would need about {format_bytes(workers * per_worker)} of memory "
-                  f"({format_bytes(per_worker)} per worker: the process and one batch of {min(chunk, seeds)} "
-                  f"scenarios) but {format_bytes(available)} is available; running {fit}", stacklevel=3)
+    batch, need = per_worker(workers)
+    warnings.warn(f"workers = {workers} would need about {format_bytes(workers * need)} of memory "
+                  f"({format_bytes(need)} per worker: the process and one batch of {batch} scenarios) but "
+                  f"{format_bytes(available)} is available; running {fit}", stacklevel=3)
     return fit
 
 
@@ -401,8 +409,7 @@ def run_montecarlo(
     settings = {k: v for k, v in overrides.items() if k != "observer.user_network"}
     first = get_scenario(family, seed=int(seeds[0]), mode=split_mode(modes[0])[0], T=T, **settings)  # bad settings
     if backend == "local" and workers > 1:
-        workers = _workers_that_fit(first, workers, chunk_size or max(1, min(250, math.ceil(len(seeds) / workers))),
-                                    len(seeds))
+        workers = _workers_that_fit(first, workers, chunk_size, len(seeds))
     wanted = {run_id(family, T, overrides, m, s) for m in modes for s in seeds}
     from ..sweeps.runner import stop_on_signals
 
@@ -438,7 +445,8 @@ def run_montecarlo(
         if rows and reports:
             from .report import write_reports
 
-            user = {k: v for k, v in overrides.items() if MONTECARLO_DEFAULTS.get(k, object()) != v}
+            user = {k: v for k, v in overrides.items()
+                    if MONTECARLO_DEFAULTS.get(k, object()) != v and k != "observer.user_network"}
             write_reports(rows, modes, out_dir, family, _command(family, seeds, modes, T, user)
                           + f"  # stopped by signal {stopped.signum} after {len(rows)} of {len(wanted)} rows")
         raise Interrupted(stopped.signum, rows) from None
@@ -446,16 +454,27 @@ def run_montecarlo(
 
 
 def network_tag(network: Callable[[], Any]) -> str:
-    """``module.Class:hash`` of the network ``network()`` makes (its class and a hash of its printed
-    architecture): the setting that tells its Monte Carlo rows apart."""
+    """``module.Class:hash`` of the network ``network()`` makes (its class and a hash of its printed architecture
+    and its initial weights): the setting that tells its Monte Carlo rows apart. Refuses a ``network`` whose two
+    calls give different weights."""
     from torch import nn
 
-    module = network()
-    if not isinstance(module, nn.Module):
-        raise ConfigError(f"network must be a function returning a torch.nn.Module (e.g. the README's make_net), "
-                          f"and it returned a {type(module).__name__}")
-    digest = hashlib.sha256(repr(module).encode()).hexdigest()[:8]
-    return f"{type(module).__module__}.{type(module).__qualname__}:{digest}"
+    def fingerprint(module: object) -> str:
+        if not isinstance(module, nn.Module):
+            raise ConfigError(f"network must be a function returning a torch.nn.Module (e.g. the README's "
+                              f"make_net), and it returned a {type(module).__name__}")
+        digest = hashlib.sha256(repr(module).encode())
+        for name, value in module.state_dict().items():
+            digest.update(name.encode())
+            digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+        return digest.hexdigest()[:12]
+
+    first = network()
+    if fingerprint(network()) != fingerprint(first):
+        raise ConfigError("network() returned different weights on two calls; each batch of the Monte Carlo "
+                          "builds its observers from a fresh call, so seed it inside (torch.manual_seed(0) before "
+                          "building the module)")
+    return f"{type(first).__module__}.{type(first).__qualname__}:{fingerprint(first)}"
 
 
 def seeds_text(seeds: Sequence[int]) -> str:

@@ -101,6 +101,11 @@ class SimulationResult:
         return self.summaries[0]
 
 
+ESTIMATE_MODES = ("aicbf", "cbf")
+"""The modes whose rows read the observer bank's estimates (``none`` has no rows, ``oracle`` reads the true
+states, the robust modes their own estimators)."""
+
+
 def check_arguments(config: object, *, network: object = None, bank: object = None, scenarios: object = None) -> None:
     """Raise :class:`ConfigError` naming what is expected where an argument of :func:`simulate` or
     :func:`build_simulation` has the wrong type (a scenario's name instead of its config, a dict, ``None``)."""
@@ -684,11 +689,13 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
             if not diverged and not bool(torch.isfinite(zhat_next).all()):
                 problem = (f"at t = {t + cfg.dt:.3g} s (step {k + 1}) "
                            f"{bank.nonfinite_problem() or 'the observer estimates hold NaN or Inf'}")
-                if controller.config.on_nonfinite == "raise":
+                if controller.config.on_nonfinite == "raise" and cfg.mode in ESTIMATE_MODES:
                     raise MeasurementError(f"{problem}; or set controller.on_nonfinite='fallback' to run on "
                                            "(the fallback input where the rows are not finite, counted)")
-                warnings.warn(f"{problem}; the run goes on (controller.on_nonfinite='fallback') and its "
-                              "estimation errors are NaN", RuntimeWarning, stacklevel=2)
+                reason = ("controller.on_nonfinite='fallback'" if cfg.mode in ESTIMATE_MODES else
+                          f"the rows of mode {cfg.mode!r} do not read these estimates")
+                warnings.warn(f"{problem}; the run goes on ({reason}) and its estimation errors are NaN",
+                              RuntimeWarning, stacklevel=2)
                 diverged = True
         with section("metrics"):
             metrics.update_inside(inside, t)
@@ -727,12 +734,14 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
     laws = {"observer": sim.law}
     if parts.robust is not None:
         laws["model"] = getattr(getattr(getattr(parts.robust, "path", None), "estimator", None), "law", None)
-    normalised = {name: {"alpha": law.param_groups[0]["alpha"], "max_step_gain": law.max_step_gain,
-                         "largest_step_gain": law.step_gain, "least_scale": law.least_scale}
-                  for name, law in laws.items() if law is not None and getattr(law, "step_gain", None) is not None}
-    if normalised:
-        for summary in summaries:
-            summary["law_step_gain"] = normalised
+    normalised = {name: law for name, law in laws.items()
+                  if law is not None and getattr(law, "max_step_gain", None) is not None}
+    for b, summary in enumerate(summaries):
+        if normalised:
+            summary["law_step_gain"] = {
+                name: {"alpha": law.param_groups[0]["alpha"], "max_step_gain": law.max_step_gain,
+                       "largest_step_gain": float(law.step_gain[b]), "least_scale": float(law.least_scale[b])}
+                for name, law in normalised.items()}
     if parts.robust is not None and getattr(parts.robust, "sampled", False):
         checked = {name: rate.nanmean(-1).tolist() for name, rate in parts.robust.path.calibrator.miss_rate().items()}
         for b, summary in enumerate(summaries):

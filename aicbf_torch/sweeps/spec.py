@@ -185,6 +185,7 @@ _NEWER_DEFAULTS = (
     ("observer", "options", {}),
     ("law", "options", {}),
     ("controller", "barrier_options", {}),
+    ("law", "max_step_gain", 1.0),
 )
 """Settings added after the first sweeps, left out of :func:`config_hash` at their defaults."""
 
