@@ -13,6 +13,7 @@ import hashlib
 import os
 import re
 import secrets
+import shutil
 import socket
 import time
 import warnings
@@ -119,7 +120,10 @@ def remove_stale_temp_files(path: str | os.PathLike, *, max_age_s: float = STALE
     removed = []
     for tmp in stale_temp_files(path, max_age_s=max_age_s):
         try:
-            tmp.unlink()
+            if tmp.is_dir() and not tmp.is_symlink():
+                shutil.rmtree(tmp)  # a private folder of an export that was killed
+            else:
+                tmp.unlink()
         except FileNotFoundError:
             continue
         except OSError as exc:

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from .atomic import _host_tag, _process_alive, atomic_write_text
-from .exceptions import Interrupted
+from .exceptions import ConfigError, Interrupted
 from .outputs import prepare_output_dir
 
 MARKER = "INCOMPLETE"
@@ -49,22 +49,36 @@ def read_marker(folder: Path) -> dict[str, Any] | None:
     return data if isinstance(data, dict) and isinstance(data.get("run"), str) else None
 
 
-def _running(marker: dict[str, Any]) -> bool:
-    """Whether the process that wrote ``marker`` may still be running (on another host: assume it is)."""
-    pid = marker.get("pid")
-    if marker.get("host") != _host_tag() or isinstance(pid, bool) or not isinstance(pid, int):
-        return True
-    return _process_alive(pid)
+_ACTIVE: set[str] = set()
+"""The folders this process is running into now (a marker of this process's pid is live only for them)."""
+
+
+def _state(marker: dict[str, Any], folder: Path) -> str:
+    """``"live"`` where the run that wrote ``marker`` into ``folder`` is going on this host, ``"ended"`` where it has
+    ended (or the marker names no process), ``"unknown"`` where this process cannot tell (another host, or a
+    platform without process checks)."""
+    pid, host = marker.get("pid"), marker.get("host")
+    if isinstance(pid, bool) or not isinstance(pid, int):
+        return "ended"
+    if host != _host_tag() or os.name != "posix":
+        return "unknown"
+    if pid == os.getpid():
+        return "live" if str(folder.resolve()) in _ACTIVE else "ended"
+    return "live" if _process_alive(pid) else "ended"
 
 
 def prepare_run_dir(value: str | Path, key: str, *, overwrite: bool = False) -> Path:
-    """:func:`~aicbf_torch.outputs.prepare_output_dir` of ``value``, where a folder left incomplete by the same run
-    (``key``) whose process has ended is replaced as with ``--overwrite``, and a folder holding only a marker counts
-    as empty. A run still writing into the folder is never disturbed."""
+    """:func:`~aicbf_torch.outputs.prepare_output_dir` of ``value``, where a folder left incomplete by a run that
+    has ended is replaced as with ``--overwrite`` when the run is the same (``key``) or left nothing but its
+    marker. A run still writing into the folder on this host is never disturbed, not even by ``--overwrite``."""
     path = Path(value).expanduser()
     usable = path.is_dir() and not path.is_symlink()
     marker = read_marker(path) if usable else None
-    if marker is not None and not _running(marker):
+    state = None if marker is None else _state(marker, path)
+    if state == "live":
+        raise ConfigError(f"--out {path} holds a run that is still writing into it ({MARKER}: process "
+                          f"{marker['pid']}); wait for it to end or stop it, or choose another --out")
+    if state == "ended":
         entries = [e.name for e in path.iterdir()]
         if marker["run"] == key or entries == [MARKER]:
             return prepare_output_dir(value, overwrite=True)
@@ -72,9 +86,10 @@ def prepare_run_dir(value: str | Path, key: str, *, overwrite: bool = False) -> 
     def owner(folder: Path) -> str:
         entries = sorted(e.name for e in folder.iterdir())
         listing = ", ".join(entries[:6]) + (f" and {len(entries) - 6} more" if len(entries) > 6 else "")
-        if marker is not None and _running(marker):
-            return f"a run that is still writing into it ({MARKER}: process {marker.get('pid')})"
-        if marker is not None:
+        if state == "unknown":
+            return (f"a run that did not finish, written by process {marker['pid']} on another host or where this "
+                    f"one cannot check it ({MARKER}: {listing}); if that run has ended")
+        if state == "ended":
             return f"the partial files of another run that did not finish ({MARKER}: {listing})"
         return f"files of an earlier run ({listing})"
 
@@ -91,6 +106,8 @@ def run_until_done(folder: Path, key: str, what: str) -> Iterator[None]:
     marker = folder / MARKER
     previous_hook = threading.excepthook
     threading.excepthook = _quiet_writer_errors(previous_hook)
+    active = str(Path(folder).resolve())
+    _ACTIVE.add(active)
     try:
         with stop_on_signals():
             folder.mkdir(parents=True, exist_ok=True)
@@ -108,6 +125,7 @@ def run_until_done(folder: Path, key: str, what: str) -> Iterator[None]:
         raise
     finally:
         threading.excepthook = previous_hook
+        _ACTIVE.discard(active)
     marker.unlink(missing_ok=True)
 
 

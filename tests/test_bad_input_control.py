@@ -112,11 +112,13 @@ def test_an_observer_network_that_turns_nan_is_named_not_the_barrier(mode):
     assert "barrier" not in str(caught.value).split("network")[0]
 
 
+@pytest.mark.parametrize("scenario", ["paper", "paper/full-output"])
 @pytest.mark.parametrize("mode", ["none", "oracle"])
-def test_a_nan_observer_in_a_mode_whose_rows_do_not_read_it_is_warned_and_the_run_ends(mode):
+def test_a_nan_observer_in_a_mode_whose_rows_do_not_read_it_is_warned_and_the_run_ends(mode, scenario):
     with pytest.warns(RuntimeWarning, match=rf"network .*_TurnsNaN.*the rows of mode '{mode}' do not read"):
-        result = simulate(get_scenario("paper", T=0.3, mode=mode), network=_TurnsNaN())
-    assert result.record.t.shape[0] > 1
+        result = simulate(get_scenario(scenario, T=0.3, mode=mode), network=_TurnsNaN())
+    assert result.record.t.shape[0] == 31
+    assert result.summary["unstable_observers"]  # a NaN linearisation counts as unstable
 
 
 def test_with_the_fallback_a_nan_observer_is_warned_once_and_the_run_ends():

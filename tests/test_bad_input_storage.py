@@ -628,23 +628,52 @@ def test_an_incomplete_folder_is_redone_by_the_same_run_and_refused_to_another(t
 
     out = tmp_path / "out"
     key = run_key("run", {"T": 1})
+    with run_until_done(out, key, "the run under way"):  # while a run writes into it, every command is refused
+        with pytest.raises(ConfigError, match="a run that is still writing into it"):
+            prepare_run_dir(out, key)
+    assert not (out / MARKER).exists()  # a run that ends normally unmarks its folder
     with pytest.raises(RuntimeError), run_until_done(out, key, "a run"):
         (out / "partial.txt").write_text("half")
         raise RuntimeError("crashed")
     assert (out / MARKER).is_file()
-    # the marker names this (live) process: even the same run is refused while it may still be writing
+    with pytest.raises(ConfigError, match="partial files of another run that did not finish"):
+        prepare_run_dir(out, run_key("run", {"T": 2}))  # this process's run has ended: no longer "writing"
+    assert (out / "partial.txt").exists()  # refused: nothing removed
+    marker = json.loads((out / MARKER).read_text())
+    (out / MARKER).write_text(json.dumps({**marker, "pid": os.getppid()}))  # as if another live process wrote it
     with pytest.raises(ConfigError, match="a run that is still writing into it"):
         prepare_run_dir(out, key)
     _mark_dead(out)
-    with pytest.raises(ConfigError, match="partial files of another run that did not finish"):
-        prepare_run_dir(out, run_key("run", {"T": 2}))
-    assert (out / "partial.txt").exists()  # refused: nothing removed
     assert prepare_run_dir(out, key) == out
     assert not any(out.iterdir())  # the same run: its partial files are replaced
     argv = ["run", "paper", "--T", "0.05", "--quiet", "--no-figures", "--no-tensorboard",
             "--out", str(tmp_path / "done")]
     assert main(argv) == 0
     assert not (tmp_path / "done" / MARKER).exists() and (tmp_path / "done" / "summary.json").exists()
+
+
+def test_a_live_run_is_never_cleared_and_an_unverifiable_marker_needs_overwrite(tmp_path):
+    from aicbf_torch.atomic import _host_tag
+    from aicbf_torch.incomplete import MARKER, prepare_run_dir, run_key
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "partial.txt").write_text("half")
+    key = run_key("run", {"T": 1})
+
+    def mark(**fields):
+        (out / MARKER).write_text(json.dumps({"run": key, **fields}))
+
+    mark(host=_host_tag(), pid=os.getppid())  # a live process of this host
+    for overwrite in (False, True):
+        with pytest.raises(ConfigError, match="still writing into it .* wait for it to end"):
+            prepare_run_dir(out, key, overwrite=overwrite)
+    assert (out / "partial.txt").exists()
+    mark(host="elsewhere", pid=os.getppid())
+    with pytest.raises(ConfigError, match="on another host .* if that run has ended; pass --overwrite"):
+        prepare_run_dir(out, key)
+    mark()  # a marker of an earlier version names no process: that run has ended
+    assert prepare_run_dir(out, key) == out and not any(out.iterdir())
 
 
 def test_a_folder_holding_only_the_marker_of_a_failed_run_takes_any_run(tmp_path):

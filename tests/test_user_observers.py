@@ -115,16 +115,23 @@ def test_a_montecarlo_of_a_user_network_runs_in_process_and_keeps_its_rows_apart
     assert len(lines) == 4 and all(json.loads(line)["metrics"] for line in lines)
     with pytest.raises(ConfigError, match="workers=1"):
         run_montecarlo("random-2", [0, 1], ["aicbf"], tmp_path / "w", T=0.1, network=linear_net, workers=2)
-    with pytest.raises(ConfigError, match="different weights on two calls"):
-        run_montecarlo("random-2", [0, 1], ["aicbf"], tmp_path / "u", T=0.1, network=lambda: nn.Linear(4, 4))
+
+
+def test_every_batch_of_a_user_network_starts_from_the_same_weights(tmp_path):
+    """The factory is called once (an unseeded one, as the README's make_net seeded outside it, is fine) and each
+    batch starts from a copy of that module; the rows carry its weights' tag."""
+    unseeded = lambda: nn.Linear(4, 4).double()  # noqa: E731
+    one = run_montecarlo("random-2", [0, 1], ["aicbf"], tmp_path / "a", T=0.1, network=unseeded, chunk_size=2)
+    tag = one[0]["settings"]["observer.user_network"]
+    from aicbf_torch.montecarlo.runner import network_tag
+
+    assert network_tag(nn.Linear(4, 4).double()) != tag  # other weights, another tag
 
 
 def test_the_tag_of_a_user_network_follows_its_weights():
     from aicbf_torch.montecarlo.runner import network_tag
 
-    def zeroed() -> nn.Module:
-        net = linear_net()
-        nn.init.zeros_(net.weight)
-        return net
-
-    assert network_tag(linear_net) == network_tag(linear_net) != network_tag(zeroed)
+    zeroed = linear_net()
+    nn.init.zeros_(zeroed.weight)
+    assert network_tag(linear_net()) == network_tag(linear_net()) != network_tag(zeroed)
+    assert network_tag(linear_net().to(torch.bfloat16))  # dtypes numpy cannot read are hashed too

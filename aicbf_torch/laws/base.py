@@ -105,6 +105,7 @@ class ObserverLaw(torch.optim.Optimizer):
         self.max_step_gain: float | None = None  # see normalise()
         self.step_gain: torch.Tensor | None = None  # (B,) the largest raw per-step gain seen per scenario
         self.least_scale: torch.Tensor | None = None  # (B,) the smallest factor the normalisation applied
+        self.stopped_steps: torch.Tensor | None = None  # (B,) agent-steps stopped for a gain that was not finite
 
     def normalise(self, max_step_gain: float) -> None:
         """From now on scale each agent's step so that its gain ``rate law_gain`` stays at most ``max_step_gain``
@@ -113,6 +114,7 @@ class ObserverLaw(torch.optim.Optimizer):
         self.max_step_gain = float(max_step_gain)
         self.step_gain = torch.zeros(self.bank.batch, dtype=like.dtype, device=like.device)
         self.least_scale = torch.ones(self.bank.batch, dtype=like.dtype, device=like.device)
+        self.stopped_steps = torch.zeros(self.bank.batch, dtype=torch.long, device=like.device)
 
     @torch.no_grad()
     def step_scale(self, rate: float) -> torch.Tensor:
@@ -120,14 +122,16 @@ class ObserverLaw(torch.optim.Optimizer):
         estimates (:meth:`~aicbf_torch.observers.ObserverBank.law_gain`), 0 where the gain is not finite: a
         normalised gradient step, as normalised LMS takes, so that a network whose gradients are large where the
         agents are (raw positions of several metres into an unscaled layer) does not overshoot and diverge. Folds
-        the largest raw gain and the least factor per scenario into :attr:`step_gain` and :attr:`least_scale`."""
+        the largest finite raw gain, the least factor and the agent-steps stopped for a non-finite gain per scenario
+        into :attr:`step_gain`, :attr:`least_scale` and :attr:`stopped_steps`."""
         gain = rate * self.bank.law_gain()
         finite = torch.isfinite(gain)
         scale = torch.where(finite, (self.max_step_gain / gain.clamp_min(1e-300)).clamp(max=1.0),
                             torch.zeros_like(gain))
-        largest = torch.where(finite, gain, torch.full_like(gain, float("inf"))).amax(-1)
+        largest = torch.where(finite, gain, torch.zeros_like(gain)).amax(-1)
         torch.maximum(self.step_gain, largest.to(self.step_gain.dtype), out=self.step_gain)
         torch.minimum(self.least_scale, scale.amin(-1).to(self.least_scale.dtype), out=self.least_scale)
+        self.stopped_steps += (~finite).sum(-1)
         return scale
 
     # -- objective ---------------------------------------------------------------------------
@@ -208,8 +212,9 @@ class ObserverLaw(torch.optim.Optimizer):
         for _ in range(group["max_iters"]):
             mask = J > group["delta_th"]  # (B, N)
             grads = self.bank.approximator.vjp(zhat, dJ_dN)
-            if scale is not None:
-                grads = [g * scale.reshape(*scale.shape, *([1] * (g.ndim - 2))).to(g.dtype) for g in grads]
+            if scale is not None:  # a zero factor stops the agent's step, NaN gradients included
+                grads = [torch.where(shaped > 0, g * shaped, torch.zeros_like(g))
+                         for g in grads for shaped in [scale.reshape(*scale.shape, *([1] * (g.ndim - 2))).to(g.dtype)]]
             self._apply(params, grads, mask, rate)
             if self._extra_takes_params:
                 self.extra_update(y, mask, params)

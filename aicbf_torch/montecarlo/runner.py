@@ -13,6 +13,7 @@ are stopped, the reports of the finished rows are written and
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -359,10 +360,11 @@ def run_montecarlo(
         record_every: record decimation of each run (metrics use every step).
         reports: on SIGTERM or SIGINT, write the reports of the rows finished so far into ``out_dir`` (a caller
             that writes its own, as a closed-loop ablation does, turns it off).
-        network: a function that makes a fresh user network ``(..., n) -> (..., n)`` for the observers of each
-            batch (as ``simulate(cfg, network=...)`` takes one), e.g. the README's ``make_net``. It runs in this
-            process (``workers = 1``, ``backend = "local"``); its rows are told apart from the shipped network's
-            by the setting ``observer.user_network``, its class and a hash of its architecture.
+        network: a function that makes the user network ``(..., n) -> (..., n)`` of the observers (as
+            ``simulate(cfg, network=...)`` takes one), e.g. the README's ``make_net``: called once, and every batch
+            starts from a copy of that module. It runs in this process (``workers = 1``, ``backend = "local"``);
+            its rows are told apart from the shipped network's by the setting ``observer.user_network``, its class
+            and a hash of its architecture and weights.
     """
     from ..modes import split_mode
     from ..scenarios.families import require_family
@@ -403,7 +405,11 @@ def run_montecarlo(
         if workers != 1 or backend != "local":
             raise ConfigError("a user network runs in this process (worker processes import only the toolkit): "
                               "run it with workers=1 and backend='local'")
-        overrides["observer.user_network"] = network_tag(network)
+        import copy
+
+        template = network()  # made once: every batch starts from a copy of the same weights
+        overrides["observer.user_network"] = network_tag(template)
+        network = functools.partial(copy.deepcopy, template)
     from ..scenarios import get_scenario
 
     settings = {k: v for k, v in overrides.items() if k != "observer.user_network"}
@@ -453,28 +459,25 @@ def run_montecarlo(
     return rows
 
 
-def network_tag(network: Callable[[], Any]) -> str:
-    """``module.Class:hash`` of the network ``network()`` makes (its class and a hash of its printed architecture
-    and its initial weights): the setting that tells its Monte Carlo rows apart. Refuses a ``network`` whose two
-    calls give different weights."""
+def network_tag(module: Any) -> str:
+    """``module.Class:hash`` of a user network (its class and a hash of its printed architecture and its weights):
+    the setting that tells its Monte Carlo rows apart."""
+    import torch
     from torch import nn
 
-    def fingerprint(module: object) -> str:
-        if not isinstance(module, nn.Module):
-            raise ConfigError(f"network must be a function returning a torch.nn.Module (e.g. the README's "
-                              f"make_net), and it returned a {type(module).__name__}")
-        digest = hashlib.sha256(repr(module).encode())
-        for name, value in module.state_dict().items():
-            digest.update(name.encode())
-            digest.update(value.detach().cpu().contiguous().numpy().tobytes())
-        return digest.hexdigest()[:12]
-
-    first = network()
-    if fingerprint(network()) != fingerprint(first):
-        raise ConfigError("network() returned different weights on two calls; each batch of the Monte Carlo "
-                          "builds its observers from a fresh call, so seed it inside (torch.manual_seed(0) before "
-                          "building the module)")
-    return f"{type(first).__module__}.{type(first).__qualname__}:{fingerprint(first)}"
+    if not isinstance(module, nn.Module):
+        raise ConfigError(f"network must be a function returning a torch.nn.Module (e.g. the README's make_net), "
+                          f"and it returned a {type(module).__name__}")
+    digest = hashlib.sha256(repr(module).encode())
+    for name, value in module.state_dict().items():
+        digest.update(name.encode())
+        if hasattr(value, "detach"):
+            flat = value.detach().cpu().contiguous().reshape(-1)
+            digest.update(str(flat.dtype).encode())
+            digest.update(flat.view(torch.uint8).numpy().tobytes())
+        else:
+            digest.update(repr(value).encode())
+    return f"{type(module).__module__}.{type(module).__qualname__}:{digest.hexdigest()[:12]}"
 
 
 def seeds_text(seeds: Sequence[int]) -> str:

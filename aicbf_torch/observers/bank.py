@@ -186,7 +186,9 @@ class ObserverBank(nn.Module):
             rows.append(torch.cat([g.reshape(B, N, -1) for g in grads if g is not None], dim=-1))
         jac = torch.stack(rows, dim=-2)  # (B, N, n, P): dN_j / dtheta
         gram = self.C @ (jac @ jac.transpose(-1, -2)) @ self.C.T  # (B, N, p, p)
-        return torch.linalg.eigvalsh(gram).amax(-1)
+        finite = torch.isfinite(gram).all(-1).all(-1)  # (B, N): the eigen solver refuses NaN matrices
+        top = torch.linalg.eigvalsh(torch.where(finite[..., None, None], gram, torch.zeros_like(gram))).amax(-1)
+        return torch.where(finite, top, torch.full_like(top, float("nan")))
 
     # -- checks ------------------------------------------------------------------------------
     def nonfinite_problem(self, zhat: torch.Tensor | None = None) -> str | None:

@@ -138,7 +138,11 @@ def check_start_stability(bank: ObserverBank) -> None:
     """Refuse a user network whose observer is unstable at the initial estimates: the largest real part of the
     eigenvalues of its linearisation ``A_c + dN/dzhat`` is positive, so the estimates run away before any
     learning (an untrained network should start at or near ``N = 0``)."""
-    eig = torch.linalg.eigvals(bank.field_jacobian(bank.zhat).detach()).real.amax(-1)  # (B, N)
+    jac = bank.field_jacobian(bank.zhat).detach()
+    if not bool(torch.isfinite(jac).all()):
+        raise ConfigError("the user network's Jacobian dN/dzhat at the initial estimates holds NaN or Inf; check its "
+                          "forward at the scenario's states")
+    eig = torch.linalg.eigvals(jac).real.amax(-1)  # (B, N)
     worst = float(eig.amax())
     if worst > 0:
         b, i = divmod(int(eig.argmax()), eig.shape[1])
@@ -740,7 +744,8 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
         if normalised:
             summary["law_step_gain"] = {
                 name: {"alpha": law.param_groups[0]["alpha"], "max_step_gain": law.max_step_gain,
-                       "largest_step_gain": float(law.step_gain[b]), "least_scale": float(law.least_scale[b])}
+                       "largest_step_gain": float(law.step_gain[b]), "least_scale": float(law.least_scale[b]),
+                       "stopped_steps": int(law.stopped_steps[b])}
                 for name, law in normalised.items()}
     if parts.robust is not None and getattr(parts.robust, "sampled", False):
         checked = {name: rate.nanmean(-1).tolist() for name, rate in parts.robust.path.calibrator.miss_rate().items()}

@@ -112,7 +112,10 @@ class RunningMetrics:
 
     def update_stability(self, jacobian: torch.Tensor) -> None:
         """Fold in the observers' linearisation ``A_c + dN/dzhat`` ``(B, N, n, n)``: its largest real eigenvalue."""
-        eig = torch.linalg.eigvals(jacobian.detach()).real.amax(-1).to(self.max_real_eig.dtype)  # (B, N)
+        jac = jacobian.detach()
+        finite = torch.isfinite(jac).all(-1).all(-1)  # (B, N): the eigen solver refuses NaN matrices
+        eig = torch.linalg.eigvals(torch.where(finite[..., None, None], jac, torch.zeros_like(jac))).real.amax(-1)
+        eig = torch.where(finite, eig, torch.full_like(eig, float("inf"))).to(self.max_real_eig.dtype)  # (B, N)
         torch.maximum(self.max_real_eig, eig, out=self.max_real_eig)
 
     def update_bounds(self, valid_v: torch.Tensor, valid_a: torch.Tensor, model: torch.Tensor,
