@@ -216,3 +216,46 @@ def test_montecarlo_rows_that_pass_the_check_summarise(tmp_path_factory, rows):
         kept = read_results(path)
     assert len(kept) == sum(montecarlo_row_problem(json.loads(json.dumps(r))) is None for r in rows)
     summarise(kept, ["none", "oracle", "aicbf"])
+
+
+def _special(kind: str, path: Path) -> None:
+    """Make ``path`` a file system entry that is no regular file."""
+    import os
+    import socket
+
+    if kind == "fifo":
+        os.mkfifo(path)
+    elif kind == "folder":
+        path.mkdir()
+    elif kind == "link to /dev/zero":
+        path.symlink_to("/dev/zero")
+    elif kind == "link to a folder":
+        path.parent.joinpath("elsewhere").mkdir(exist_ok=True)
+        path.symlink_to(path.parent / "elsewhere")
+    elif kind == "link to nothing":
+        path.symlink_to(path.parent / "nowhere")
+    elif kind == "socket":
+        with socket.socket(socket.AF_UNIX) as sock:
+            sock.bind(str(path))
+
+
+@FAST
+@given(kind=st.sampled_from(["fifo", "folder", "link to /dev/zero", "link to a folder", "socket", "link to nothing"]),
+       name=st.sampled_from(["results.jsonl"]), rows_first=st.booleans())
+def test_the_result_store_refuses_every_special_file_before_reading(tmp_path_factory, kind, name, rows_first):
+    """Whatever kind of entry stands where ``results.jsonl`` should be, the readers refuse it by its kind at once
+    (never block on a FIFO, never read ``/dev/zero`` until memory runs out)."""
+    from aicbf_torch.exceptions import SweepError
+    from aicbf_torch.sweeps.results import ResultStore
+
+    if kind == "link to /dev/zero" and not Path("/dev/zero").exists():
+        return
+    folder = tmp_path_factory.mktemp("store")
+    if rows_first:
+        (folder / "other.jsonl").write_text('{"run_id": "a"}\n')
+    _special(kind, folder / name)
+    if kind != "link to nothing":  # read_rows reads an absent file as no rows; the store refuses to append to it
+        with address_space_cap(), pytest.raises(SweepError, match="not a regular file"):
+            read_rows(folder)  # the store's folder: its results.jsonl is what stands there
+    with address_space_cap(), pytest.raises(SweepError):
+        ResultStore(folder).open()

@@ -206,6 +206,11 @@ class ResultStore:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self._lock()
         try:
+            if self.path.is_symlink() and not self.path.exists():
+                raise SweepError(f"{self.path} is a symbolic link to nothing; results are appended to a regular "
+                                 f"{RESULTS_NAME}: remove the link, or give another --out")
+            if self.path.exists():
+                _require_regular_file(self.path)  # a folder of that name too (read_rows would read inside it)
             rows = read_rows(self.path, repair=True, check=self.check)
             self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         except BaseException:
