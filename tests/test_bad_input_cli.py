@@ -510,15 +510,23 @@ def test_values_argparse_would_misread_give_one_error_line(argv, named, tmp_path
     assert not out.exists()
 
 
-def test_local_workers_are_capped_by_the_memory_they_need(tmp_path, monkeypatch):
-    from aicbf_torch.montecarlo import run_montecarlo
-    from aicbf_torch.montecarlo.runner import WORKER_BASE_BYTES
+def test_local_workers_are_capped_by_the_memory_they_need(monkeypatch):
+    from aicbf_torch.montecarlo.runner import WORKER_BASE_BYTES, _workers_that_fit
+    from aicbf_torch.resources import estimate_bytes
 
-    monkeypatch.setattr("os.cpu_count", lambda: 8)
-    monkeypatch.setattr("aicbf_torch.resources.available_memory", lambda: int(2.5 * WORKER_BASE_BYTES))
+    cfg = get_scenario("random-2", T=0.05)
+    per_worker = WORKER_BASE_BYTES + estimate_bytes(cfg.replace(batch=1)).total
+    monkeypatch.setattr("aicbf_torch.resources.available_memory", lambda: int(2.5 * per_worker))
     with pytest.warns(UserWarning, match=r"workers = 4 would need about .* is available; running 2"):
-        rows = run_montecarlo("random-2", [0, 1], ["none"], tmp_path / "mc", T=0.05, workers=4, chunk_size=1)
-    assert len(rows) == 2
+        assert _workers_that_fit(cfg, 4, 1, 2) == 2
+    monkeypatch.setattr("aicbf_torch.resources.available_memory", lambda: 100 * per_worker)
+    assert _workers_that_fit(cfg, 4, 1, 2) == 4
+    # without a chunk size the batch grows as the workers fall: the check follows it
+    big = get_scenario("random-2", T=15.0)
+    monkeypatch.setattr("aicbf_torch.resources.available_memory",
+                        lambda: 3 * (WORKER_BASE_BYTES + estimate_bytes(big.replace(batch=250)).total) - 1)
+    with pytest.warns(UserWarning, match="running 2"):
+        assert _workers_that_fit(big, 8, None, 1000) == 2
 
 
 def test_a_seed_beyond_64_bits_runs(tmp_path):

@@ -769,7 +769,7 @@ def test_an_export_without_room_is_refused_before_writing(tmp_path, monkeypatch)
 
 
 @needs_proc
-@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.parametrize("workers", [1, pytest.param(2, marks=pytest.mark.slow)])
 def test_sigterm_stops_a_local_montecarlo_with_exit_143_and_reports(tmp_path, workers, wait_until):
     _montecarlo_sigterm(tmp_path, "local", workers, wait_until)
 
