@@ -24,7 +24,7 @@ from typing import Any
 
 from .atomic import _host_tag, _process_alive, atomic_write_text
 from .exceptions import ConfigError, Interrupted
-from .outputs import prepare_output_dir
+from .outputs import listing, prepare_output_dir
 
 MARKER = "INCOMPLETE"
 """The file a run folder holds while its run has not finished."""
@@ -84,14 +84,13 @@ def prepare_run_dir(value: str | Path, key: str, *, overwrite: bool = False) -> 
             return prepare_output_dir(value, overwrite=True)
 
     def owner(folder: Path) -> str:
-        entries = sorted(e.name for e in folder.iterdir())
-        listing = ", ".join(entries[:6]) + (f" and {len(entries) - 6} more" if len(entries) > 6 else "")
+        shown = listing([e.name for e in folder.iterdir()])
         if state == "unknown":
             return (f"a run that did not finish, written by process {marker['pid']} on another host or where this "
-                    f"one cannot check it ({MARKER}: {listing}); if that run has ended")
+                    f"one cannot check it ({MARKER}: {shown}); if that run has ended")
         if state == "ended":
-            return f"the partial files of another run that did not finish ({MARKER}: {listing})"
-        return f"files of an earlier run ({listing})"
+            return f"the partial files of another run that did not finish ({MARKER}: {shown})"
+        return f"files of an earlier run ({shown})"
 
     return prepare_output_dir(value, overwrite=overwrite, owner=owner)
 

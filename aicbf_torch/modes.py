@@ -8,6 +8,9 @@ estimation margin; ``oracle``: the barrier on the true external states and dynam
 bounds; ``rcbf``: the same rows with fixed worst-case bounds and no learning."""
 ROBUST_MODES = ("raicbf", "rcbf")
 """The modes whose rows are the robust position rows on measured outputs."""
+ESTIMATE_MODES = ("aicbf", "cbf")
+"""The modes whose rows read the observer bank's estimates (``none`` has no rows, ``oracle`` reads the true
+states, the robust modes their own estimators)."""
 PAPER_MODES = ("none", "cbf", "aicbf")
 """The three modes of the paper's Fig. 11."""
 

@@ -32,7 +32,8 @@ def output_path(value: str | os.PathLike[str], flag: str = "--out") -> Path:
     return Path(text).expanduser()
 
 
-def _nearest_existing(path: Path) -> Path:
+def nearest_existing(path: Path) -> Path:
+    """``path`` or its nearest parent that exists (a link counts, whatever it leads to)."""
     current = path
     while not os.path.lexists(current):
         parent = current.parent
@@ -75,13 +76,14 @@ def check_output_location(path: Path, flag: str = "--out") -> None:
     """Raise :class:`ConfigError` unless ``path`` is (or can be created as) a writable folder."""
     if path.exists() and not path.is_dir():
         raise ConfigError(f"{flag} {path} is a file, not a folder; give a folder path (or remove the file)")
-    existing = _nearest_existing(path.absolute())
+    existing = nearest_existing(path.absolute())
     if not existing.is_dir():
         raise _not_a_folder(flag, path, existing)
     _probe_writable(existing, path, flag)
 
 
-def _listing(entries: list[str]) -> str:
+def listing(entries: list[str]) -> str:
+    """The first :data:`SHOWN_ENTRIES` of a folder's ``entries``, sorted, and how many more."""
     shown = ", ".join(sorted(entries)[:SHOWN_ENTRIES])
     more = len(entries) - SHOWN_ENTRIES
     return shown + (f" and {more} more" if more > 0 else "")
@@ -139,7 +141,7 @@ def prepare_output_dir(value: str | os.PathLike[str], *, overwrite: bool = False
     if overwrite:
         clear_folder(path, flag)
         return path
-    held = owner(path) if owner is not None else f"files of an earlier run ({_listing(entries)})"
+    held = owner(path) if owner is not None else f"files of an earlier run ({listing(entries)})"
     if held is None:
         return path
     raise ConfigError(f"{flag} {path} already holds {held}; pass --overwrite to replace its contents, or choose "
@@ -151,7 +153,7 @@ def check_output_file(value: str | os.PathLike[str], flag: str) -> Path:
     path = output_path(value, flag)
     if path.is_dir():
         raise ConfigError(f"{flag} {path} is a folder; give a file path")
-    existing = _nearest_existing(path.absolute().parent)
+    existing = nearest_existing(path.absolute().parent)
     if not existing.is_dir():
         raise _not_a_folder(flag, path, existing)
     _probe_writable(existing, path, flag)  # files are written through a temporary file beside them

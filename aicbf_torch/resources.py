@@ -123,11 +123,10 @@ def check_free_space(folder: os.PathLike | str, needed: int, what: str = "the ru
     import shutil
     from pathlib import Path
 
-    existing = Path(folder).absolute()
-    while not existing.exists() and existing.parent != existing:
-        existing = existing.parent
+    from .outputs import nearest_existing
+
     try:
-        free = shutil.disk_usage(existing).free
+        free = shutil.disk_usage(nearest_existing(Path(folder).absolute())).free
     except OSError:
         return
     if free < needed:

@@ -212,9 +212,8 @@ class ObserverLaw(torch.optim.Optimizer):
         for _ in range(group["max_iters"]):
             mask = J > group["delta_th"]  # (B, N)
             grads = self.bank.approximator.vjp(zhat, dJ_dN)
-            if scale is not None:  # a zero factor stops the agent's step, NaN gradients included
-                grads = [torch.where(shaped > 0, g * shaped, torch.zeros_like(g))
-                         for g in grads for shaped in [scale.reshape(*scale.shape, *([1] * (g.ndim - 2))).to(g.dtype)]]
+            if scale is not None:
+                grads = [_scaled(g, scale) for g in grads]
             self._apply(params, grads, mask, rate)
             if self._extra_takes_params:
                 self.extra_update(y, mask, params)
@@ -297,6 +296,13 @@ class ObserverLaw(torch.optim.Optimizer):
         for p, g in zip(params, grads, strict=True):
             m = mask.reshape(*mask.shape, *([1] * (p.ndim - 2))).to(p.dtype)
             p.addcmul_(m, g, value=-rate)
+
+
+def _scaled(grad: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """A per-agent gradient ``(B, N, ...)`` times its agent's factor ``scale (B, N)``; a zero factor stops the
+    agent's step, NaN gradients included."""
+    factor = scale.reshape(*scale.shape, *([1] * (grad.ndim - 2))).to(grad.dtype)
+    return torch.where(factor > 0, grad * factor, torch.zeros_like(grad))
 
 
 def _takes_params(method: Callable) -> bool:

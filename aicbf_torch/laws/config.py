@@ -69,9 +69,10 @@ class LawConfig:
                                  or not 0 < gain < float("inf")):
             raise ConfigError(f"law.max_step_gain must be a finite number > 0 or unset, got {gain!r}")
         law = build_law(self.name, bank, dt=dt, **options)
+        from ..observers.approximators import StackedModule
         from .paper import PaperLaw
 
-        if gain is not None and hasattr(bank.approximator, "template") and isinstance(law, PaperLaw):
+        if gain is not None and isinstance(bank.approximator, StackedModule) and isinstance(law, PaperLaw):
             law.normalise(gain)  # a user network under the output-error law: its step is normalised
         extra = select_options("derivative estimator", self.derivative, DERIVATIVES.get(self.derivative), 1,
                                {"tau": self.derivative_tau}, {"tau": defaults["derivative_tau"]},

@@ -196,22 +196,25 @@ class ObserverBank(nn.Module):
         estimates, the weights or the network's output ``N_theta(zhat)``, naming the first scenario and agent;
         ``None`` where all are finite."""
         zhat = self.zhat if zhat is None else zhat
-        with torch.no_grad():
-            weights = list(self.approximator.parameters())
-            checks = [("its estimates zhat", zhat)]
-            checks += [(f"its weights {name}", p) for name, p in self.approximator.named_parameters()]
-            if bool(torch.isfinite(zhat).all()) and all(bool(torch.isfinite(p).all()) for p in weights):
-                checks.append(("the network's output N_theta(zhat)", self.approximator(zhat)))
         network = getattr(self.approximator, "user_class", type(self.approximator).__name__)
-        for what, value in checks:
+
+        def named(what: str, value: torch.Tensor) -> str | None:
             bad = ~torch.isfinite(value.detach())
-            if bool(bad.any()):
-                where = bad.nonzero()[0].tolist()
-                at = f" (scenario {where[0]}, agent {where[1]})" if value.dim() >= 2 and len(where) >= 2 else ""
-                return (f"the observer's {what.removeprefix('its ')} hold NaN or Inf{at}; network {network}: check "
-                        "its forward for a division, log or sqrt that can fail, or slow the law (a smaller "
-                        "law.alpha, law.max_step_gain, law.sigma > 0 or law.w_max)")
-        return None
+            if not bool(bad.any()):
+                return None
+            where = bad.nonzero()[0].tolist()
+            at = f" (scenario {where[0]}, agent {where[1]})" if value.dim() >= 2 and len(where) >= 2 else ""
+            return (f"the observer's {what} hold NaN or Inf{at}; network {network}: check its forward for a "
+                    "division, log or sqrt that can fail, or slow the law (a smaller law.alpha, law.max_step_gain, "
+                    "law.sigma > 0 or law.w_max)")
+
+        with torch.no_grad():
+            inputs = [("estimates zhat", zhat)] + [(f"weights {n}", p) for n, p in self.approximator.named_parameters()]
+            for what, value in inputs:
+                problem = named(what, value)
+                if problem is not None:
+                    return problem
+            return named("network's output N_theta(zhat)", self.approximator(zhat))
 
     def check_measurement(self, y: torch.Tensor) -> None:
         """Raise unless ``y`` is a finite ``(B, N, p)`` tensor."""

@@ -47,7 +47,7 @@ from ..exceptions import ConfigError, MeasurementError, ShapeError
 from ..exporting import exported
 from ..laws.base import ObserverLaw, viewable
 from ..laws.derivatives import OutputDerivative
-from ..modes import ROBUST_MODES
+from ..modes import ESTIMATE_MODES, ROBUST_MODES
 from ..observers.bank import ObserverBank
 from ..resources import check_resources
 from ..sensing import Reading, Sensor, stream_seed
@@ -99,11 +99,6 @@ class SimulationResult:
     def summary(self) -> dict:
         """The summary of scenario 0 (the only one unless ``batch > 1``)."""
         return self.summaries[0]
-
-
-ESTIMATE_MODES = ("aicbf", "cbf")
-"""The modes whose rows read the observer bank's estimates (``none`` has no rows, ``oracle`` reads the true
-states, the robust modes their own estimators)."""
 
 
 def check_arguments(config: object, *, network: object = None, bank: object = None, scenarios: object = None) -> None:
