@@ -4,6 +4,7 @@ bench."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -252,41 +253,60 @@ def _check_flush(args: argparse.Namespace) -> None:
         raise ConfigError(f"--tb-flush-every must be a positive number of control steps, got {every}; e.g. 100")
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    from .experiment import run_experiment
+@contextlib.contextmanager
+def _run_folder(args: argparse.Namespace, cfg, kind: str, key_parts: dict, *, copies: int = 1,
+                what: str = "the run"):
+    """The folder of an ``aicbf run`` or ``aicbf compare`` (``kind``): the sizes checked before any work, the folder
+    prepared (refused when it holds another run, see :func:`aicbf_torch.incomplete.prepare_run_dir`), its free
+    space checked against ``copies`` runs' outputs, and the folder marked incomplete until the body ends."""
     from .incomplete import prepare_run_dir, run_key, run_until_done
     from .resources import check_free_space, check_resources, estimate_output_bytes
-    from .scenarios.swarm import SwarmConfig
+
+    check_resources(cfg)
+    key = run_key(kind, {"config": cfg.to_dict(), **key_parts,
+                         "outputs": [args.no_figures, args.no_tensorboard, bool(getattr(args, "animate", False))]})
+    default = _default_out(args.scenario, cfg.mode if kind == "run" else kind)
+    out = prepare_run_dir(default if args.out is None else args.out, key, overwrite=args.overwrite)
+    need = copies * estimate_output_bytes(cfg, figures=not args.no_figures, tensorboard=not args.no_tensorboard)
+    check_free_space(out, need, **({} if copies == 1 else {"what": what}))
+    with run_until_done(out, key, f"aicbf {kind} {args.scenario}"):
+        yield out
+
+
+SWARM_SUMMARY_KEYS = ("scenario", "mode", "n_agents", "pair_collisions", "collision_names", "min_pair_distance",
+                      "reached_goal", "agents_at_goal", "time_to_goal", "deadlock", "deadlocked_agents", "qp_failures",
+                      "cbf_relaxed_steps", "wall_time_s")
+"""The summary keys ``aicbf run`` prints for a swarm."""
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .experiment import is_swarm, run_experiment
 
     _check_flush(args)
     cfg = _config(args)
-    if isinstance(cfg, SwarmConfig):
-        from .swarm_experiment import cmd_run_swarm
-
-        return cmd_run_swarm(args, cfg)
-    if args.animate:
+    swarm = is_swarm(cfg)
+    if swarm and args.observer_checkpoint is not None:
+        raise ConfigError(f"--observer-checkpoint warm-starts the observers of a single-agent scenario; the swarm "
+                          f"{cfg.name} builds each agent's observers of the others itself: drop the option")
+    if args.animate and not swarm:
         raise ConfigError("--animate draws swarm runs (swarm-circle-M, swarm-crossing-M, swarm-random-M); "
                           "drop it for a single-agent scenario")
-    if (cfg.mode in ROBUST_MODES and not cfg.sensor.perfect
+    if (not swarm and cfg.mode in ROBUST_MODES and not cfg.sensor.perfect
             and not any(item.split("=", 1)[0].strip() == "robust.compare_estimators" for item in args.set or [])):
         cfg = cfg.with_overrides({"robust.compare_estimators": True})  # fig_sensor shows every estimator
-    check_resources(cfg)
-    key = run_key("run", {"config": cfg.to_dict(), "checkpoint": args.observer_checkpoint,
-                          "outputs": [args.no_figures, args.no_tensorboard]})
-    out = prepare_run_dir(_default_out(args.scenario, cfg.mode) if args.out is None else args.out, key,
-                          overwrite=args.overwrite)
     bank = None
     if args.observer_checkpoint is not None:
         from .training import warm_start_bank
 
-        bank = warm_start_bank(cfg, args.observer_checkpoint)
-    check_free_space(out, estimate_output_bytes(cfg, figures=not args.no_figures, tensorboard=not args.no_tensorboard))
-    with run_until_done(out, key, f"aicbf run {args.scenario}"):
+        bank = warm_start_bank(cfg, args.observer_checkpoint)  # a damaged checkpoint is refused before any folder
+    with _run_folder(args, cfg, "run", {"checkpoint": args.observer_checkpoint}) as out:
         result = run_experiment(cfg, out, bank=bank, figures=not args.no_figures,
-                                tensorboard=not args.no_tensorboard, progress=not args.quiet,
+                                tensorboard=not args.no_tensorboard, animate=args.animate, progress=not args.quiet,
                                 flush_every=args.tb_flush_every, report=_stage_printer(args))
     summaries = getattr(result, "summaries", None) or [result.summary]
-    if len(summaries) > 1:
+    if swarm:
+        print(json.dumps({k: result.summary[k] for k in SWARM_SUMMARY_KEYS}, indent=2))
+    elif len(summaries) > 1:
         print(batch_table(summaries))
     else:
         _print_summary(result.summary)
@@ -295,42 +315,42 @@ def cmd_run(args: argparse.Namespace) -> int:
         source = bank.loaded_from
         print(f"observers warm-started from {source['path']} (trained on {source['trained_on'] or 'an unnamed run'}; "
               "summary.json: observer_checkpoint)")
-    print(f"wrote {out}/summary.json" + ("" if args.no_figures else ", figures") +
-          ("" if args.no_tensorboard else f", TensorBoard events in {out}/tb"))
+    if swarm:
+        wrote = ["summary.json"] + ([] if args.no_figures else ["swarm_snapshots.png"]) + (
+            ["swarm.gif"] if args.animate else [])
+        print(f"wrote {out}/" + f", {out}/".join(wrote) + ("" if args.no_tensorboard else
+                                                            f", TensorBoard events in {out}/tb"))
+    else:
+        print(f"wrote {out}/summary.json" + ("" if args.no_figures else ", figures") +
+              ("" if args.no_tensorboard else f", TensorBoard events in {out}/tb"))
     return 0
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from .experiment import compare_modes
-    from .incomplete import prepare_run_dir, run_key, run_until_done
-    from .resources import check_free_space, check_resources, estimate_output_bytes
-    from .scenarios.swarm import SwarmConfig
+    from .experiment import COMPARE_MODES, compare_modes, is_swarm
 
     _check_flush(args)
     cfg = _config(args)
-    if isinstance(cfg, SwarmConfig):
-        from .swarm_experiment import cmd_compare_swarm
-
-        return cmd_compare_swarm(args, cfg)
-    check_resources(cfg)
-    key = run_key("compare", {"config": cfg.to_dict(), "outputs": [args.no_figures, args.no_tensorboard]})
-    out = prepare_run_dir(_default_out(args.scenario, "compare") if args.out is None else args.out, key,
-                          overwrite=args.overwrite)
-    from .experiment import COMPARE_MODES
-
-    check_free_space(out, len(COMPARE_MODES) * estimate_output_bytes(cfg, figures=not args.no_figures,
-                                                                     tensorboard=not args.no_tensorboard),
-                     what="the comparison")
-    with run_until_done(out, key, f"aicbf compare {args.scenario}"):
+    swarm = is_swarm(cfg)
+    with _run_folder(args, cfg, "compare", {}, copies=len(COMPARE_MODES), what="the comparison") as out:
         results = compare_modes(cfg, out, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
                                 progress=not args.quiet, flush_every=args.tb_flush_every,
                                 report=_stage_printer(args))
     _print_compile(cfg)
     for mode, result in results.items():
         s = result.summary
-        print(f"{mode:6s} collided with: {', '.join(_names(s)) or 'none'}; min_true_distance="
-              f"{s['min_true_distance']:.3f} m, goal_error={s['goal_error']:.3f} m")
-    print(f"wrote {out}/comparison.json" + ("" if args.no_figures else f" and {out}/fig11_comparison.png"))
+        if swarm:
+            distance = s["min_pair_distance"]
+            print(f"{mode:6s} colliding_pairs={s['pair_collisions']} min_pair_distance="
+                  f"{'-' if distance is None else f'{distance:.3f}'} agents_at_goal={s['agents_at_goal']}/"
+                  f"{s['n_agents']}")
+        else:
+            print(f"{mode:6s} collided with: {', '.join(_names(s)) or 'none'}; min_true_distance="
+                  f"{s['min_true_distance']:.3f} m, goal_error={s['goal_error']:.3f} m")
+    if swarm:
+        print(f"wrote {out}/comparison.json and one folder per mode")
+    else:
+        print(f"wrote {out}/comparison.json" + ("" if args.no_figures else f" and {out}/fig11_comparison.png"))
     return 0
 
 

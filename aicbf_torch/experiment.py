@@ -15,6 +15,7 @@ from .jsonsafe import dumps
 from .observers.bank import ObserverBank
 from .scenarios.config import ScenarioConfig
 from .sim.closed_loop import SimulationResult, build_simulation, run_simulation
+from .sim.swarm import SwarmResult
 
 MAX_EVENT_SCENARIOS = 16
 """A batch writes TensorBoard events for its first this many scenarios (``tb/scenario_<b>``); every scenario's
@@ -35,15 +36,22 @@ def write_json(path: str | Path, data: object) -> Path:
     return atomic_write_bytes(path, text.encode())
 
 
-def summary_document(result: SimulationResult, timing_s: dict[str, float] | None = None) -> dict:
+def is_swarm(config: object) -> bool:
+    """Whether ``config`` is a swarm scenario (controlled agents besides the local one,
+    :class:`~aicbf_torch.scenarios.swarm.SwarmConfig`)."""
+    return getattr(config, "swarm", None) is not None
+
+
+def summary_document(result: SimulationResult | SwarmResult, timing_s: dict[str, float] | None = None) -> dict:
     """The ``summary.json`` content: scenario 0's summary, every scenario's under ``batch`` when B > 1, the
-    ``agent_index`` note (:data:`AGENT_INDEX_NOTE`), ``observer_checkpoint`` (the checkpoint the observers were
-    warm-started from, the bank's ``loaded_from``, or ``null``) and, with ``timing_s``, the compute time
-    of each stage [s]."""
+    ``agent_index`` note of a single-agent run (:data:`AGENT_INDEX_NOTE`; a swarm's summary names its agents),
+    ``observer_checkpoint`` (the checkpoint the observers were warm-started from, the bank's ``loaded_from``, or
+    ``null``) and, with ``timing_s``, the compute time of each stage [s]."""
     doc = dict(result.summary)
     if len(result.summaries) > 1:
         doc["batch"] = result.summaries
-    doc["agent_index"] = AGENT_INDEX_NOTE
+    if not is_swarm(result.config):
+        doc["agent_index"] = AGENT_INDEX_NOTE
     loaded = getattr(getattr(result, "bank", None), "loaded_from", None)
     doc["observer_checkpoint"] = dict(loaded) if loaded else None  # the checkpoint a warm start read
     if timing_s is not None:
@@ -106,41 +114,50 @@ def run_experiment(
     bank: ObserverBank | None = None,
     figures: bool = True,
     tensorboard: bool = True,
+    animate: bool = False,
     progress: bool = False,
     flush_every: int | None = None,
     report: Callable[[str], None] | None = None,
-) -> SimulationResult:
-    """Run ``config``; with ``out_dir``, write ``summary.json``, PNG figures and ``tb/`` events there.
+) -> SimulationResult | SwarmResult:
+    """Run ``config`` (a single-agent or a swarm scenario); with ``out_dir``, write ``summary.json``, PNG figures
+    and ``tb/`` events there.
 
-    The events are written while the run goes on, flushed every ``flush_every`` control steps (default
-    :data:`aicbf_torch.logging.tensorboard.FLUSH_EVERY`), so TensorBoard shows a long run as it progresses; a
-    batch logs its first :data:`MAX_EVENT_SCENARIOS` scenarios (:func:`event_dirs`). ``report`` receives one
-    line per stage (simulate, figures, events) with its compute time; ``summary.json`` keeps them under
-    ``timing_s`` (``build``, ``simulate``, ``figures``, ``events`` [s of compute time]). A swarm scenario runs
-    through :func:`aicbf_torch.swarm_experiment.run_swarm_experiment` and returns its result.
+    A single-agent run writes the paper's figures and streams its events while the run goes on, flushed every
+    ``flush_every`` control steps (default :data:`aicbf_torch.logging.tensorboard.FLUSH_EVERY`), so TensorBoard
+    shows a long run as it progresses; a batch logs its first :data:`MAX_EVENT_SCENARIOS` scenarios
+    (:func:`event_dirs`). A swarm writes ``swarm_snapshots.png``, with ``animate`` also ``swarm.gif``, and its
+    scalars after the run. ``report`` receives one line per stage (simulate, figures, animation, events) with its
+    compute time; ``summary.json`` keeps them under ``timing_s`` (``build``, ``simulate``, ``figures``,
+    ``animation``, ``events`` [s of compute time]).
     """
-    if getattr(config, "swarm", None) is not None:
-        from .swarm_experiment import run_swarm_experiment
+    from .exceptions import ConfigError
 
-        return run_swarm_experiment(config, out_dir, figures=figures, tensorboard=tensorboard, progress=progress)
+    swarm = is_swarm(config)
+    if animate and not swarm:
+        raise ConfigError("animate draws swarm runs (swarm-circle-M, swarm-crossing-M, swarm-random-M); drop it for "
+                          "a single-agent scenario")
     say = report or (lambda line: None)
     started = time.perf_counter()
     sim = build_simulation(config, network=network, barrier=barrier, bank=bank)
     timing = {"build": time.perf_counter() - started}
     live = None
-    if out_dir is not None and tensorboard:
+    if out_dir is not None and tensorboard and not swarm:
         from .logging.tensorboard import FLUSH_EVERY, LiveEvents
 
         flush_every = FLUSH_EVERY if flush_every is None else flush_every
         live = LiveEvents(event_dirs(out_dir, config.batch), sim.x_goal, sim.local.position_indices, flush_every,
                           measurements=not config.sensor.perfect)
     what = f"{config.name} [{config.mode}]" + (f", {config.batch} scenarios" if config.batch > 1 else "")
-    say(f"simulating {what}: {config.T:g} s of simulated time, {config.steps} steps"
+    crowd = f"{config.n_controlled} controlled UAVs, " if swarm else ""
+    say(f"simulating {what}: {crowd}{config.T:g} s of simulated time, {config.steps} steps"
         + (f"; events stream to {Path(out_dir) / 'tb'} every {live.flush_every} steps" if live else ""))
     started = time.perf_counter()
     try:
-        result = run_simulation(sim, progress=progress, on_samples=live,
-                                samples_every=live.flush_every if live else config.steps + 1)
+        if swarm:
+            result = sim.run(progress=progress, record_estimates=animate)
+        else:
+            result = run_simulation(sim, progress=progress, on_samples=live,
+                                    samples_every=live.flush_every if live else config.steps + 1)
     except BaseException:
         if live is not None:
             live.close()
@@ -152,6 +169,16 @@ def run_experiment(
         return result
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    outputs = _swarm_outputs if swarm else _single_agent_outputs
+    outputs(result, out, live, timing, say, figures=figures, tensorboard=tensorboard, animate=animate)
+    write_json(out / "summary.json", summary_document(result, timing))
+    return result
+
+
+def _single_agent_outputs(result: SimulationResult, out: Path, live, timing: dict[str, float],
+                          say: Callable[[str], None], *, figures: bool, tensorboard: bool, animate: bool) -> None:
+    """The paper's figures and the end of the streamed events of a single-agent run (:func:`run_experiment`)."""
+    config = result.config
     if len(result.summaries) > 1:
         result.record.meta.setdefault("seeds", [s["seed"] for s in result.summaries])
     paths = {}
@@ -175,8 +202,24 @@ def run_experiment(
         more = (f" (the first {len(live.logs)} of {config.batch} scenarios; summary.json holds every one)"
                 if len(live.logs) < config.batch else "")
         say(f"events: finished {len(live.logs)} TensorBoard run(s) in {timing['events']:.2f} s{more}")
-    write_json(out / "summary.json", summary_document(result, timing))
-    return result
+
+
+def _swarm_outputs(result: SwarmResult, out: Path, live, timing: dict[str, float], say: Callable[[str], None], *,
+                   figures: bool, tensorboard: bool, animate: bool) -> None:
+    """The snapshot figure, the animation and the TensorBoard scalars of a swarm run (:func:`run_experiment`)."""
+    from .logging.swarm_figures import save_swarm_animation, save_swarm_snapshots, write_swarm_tensorboard
+
+    record = result.record
+    stages = ((figures, "figures", "swarm_snapshots.png",
+               lambda: save_swarm_snapshots(record, out / "swarm_snapshots.png")),
+              (animate, "animation", "swarm.gif", lambda: save_swarm_animation(record, out / "swarm.gif")),
+              (tensorboard, "events", "TensorBoard scalars", lambda: write_swarm_tensorboard(record, out / "tb")))
+    for wanted, stage, what, write in stages:
+        if wanted:
+            started = time.perf_counter()
+            write()
+            timing[stage] = time.perf_counter() - started
+            say(f"{stage}: {what} in {timing[stage]:.2f} s")
 
 
 def compare_modes(
@@ -189,11 +232,12 @@ def compare_modes(
     progress: bool = False,
     flush_every: int | None = None,
     report: Callable[[str], None] | None = None,
-) -> dict[str, SimulationResult]:
+) -> dict[str, SimulationResult | SwarmResult]:
     """Run ``config`` in each mode (the paper's Fig. 11, plus ``raicbf`` and the ``oracle``) and draw the comparison.
 
     Each mode's outputs go to ``out_dir/<mode>`` (see :func:`run_experiment`); ``comparison.json`` holds the
-    summaries by mode (numbered as ``summary.json``)."""
+    summaries by mode (numbered as ``summary.json``); ``fig11_comparison.png`` draws a single-agent scenario's
+    modes side by side (a swarm's each have their ``swarm_snapshots.png``)."""
     results = {}
     for mode in modes:
         sub = None if out_dir is None else Path(out_dir) / mode
@@ -203,7 +247,7 @@ def compare_modes(
         )
     if out_dir is not None:
         out = Path(out_dir)
-        if figures:
+        if figures and not is_swarm(config):
             from .logging.figures import save_comparison
 
             save_comparison({m: r.record for m, r in results.items()}, out)

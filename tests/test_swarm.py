@@ -8,10 +8,11 @@ import warnings
 import pytest
 import torch
 
+from aicbf_torch.barriers import FunctionBarrier
 from aicbf_torch.exceptions import ConfigError
 from aicbf_torch.scenarios import family_of, get_scenario
 from aicbf_torch.scenarios.swarm import SwarmConfig, SwarmSettings
-from aicbf_torch.sim.closed_loop import simulate
+from aicbf_torch.sim.closed_loop import batch_scenarios, build_simulation, simulate
 from aicbf_torch.sim.swarm import SwarmLoop, build_swarm, gather_neighbours, neighbour_index, simulate_swarm
 
 
@@ -196,9 +197,70 @@ def test_aicbf_run_of_a_swarm_writes_summary_figure_and_animation(tmp_path) -> N
     assert main(["run", "paper", "--T", "0.1", "--out", str(tmp_path / "p"), "--animate"]) == 2  # swarms only
 
 
-def test_single_agent_entry_points_refuse_a_swarm() -> None:
-    with pytest.raises(ConfigError, match="simulate_swarm"):
-        simulate(get_scenario("swarm-circle-3", T=0.1))
+def test_the_one_entry_point_runs_a_swarm_as_the_swarm_simulator() -> None:
+    cfg = get_scenario("swarm-circle-3", mode="raicbf", T=0.4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        one, two = simulate(cfg), simulate_swarm(cfg)
+    torch.testing.assert_close(one.record.x, two.record.x, rtol=0, atol=0)
+    assert {k: v for k, v in one.summary.items() if k != "wall_time_s"} == {
+        k: v for k, v in two.summary.items() if k != "wall_time_s"}
+    configs = [get_scenario("swarm-circle-3", seed=s, T=0.2) for s in (0, 1)]
+    assert batch_scenarios(configs).batch == 2
+    with pytest.raises(ConfigError, match="one kind"):
+        batch_scenarios([get_scenario("paper", T=0.2), configs[0]])
+    bank = get_scenario("paper", T=0.2).build_observers()
+    with pytest.raises(ConfigError, match="drop bank="):
+        build_simulation(cfg, bank=bank)
+
+
+def _zero_last(net: torch.nn.Module) -> torch.nn.Module:
+    torch.nn.init.zeros_(net[-1].weight)
+    torch.nn.init.zeros_(net[-1].bias)
+    return net.double()
+
+
+def test_a_user_barrier_keeps_every_pair_of_a_swarm_outside_its_own_radius() -> None:
+    # two agents swap places 5 m apart; the user's barrier asks for 4 m between them, which the shipped one does not
+    radius = 4.0
+    barrier = FunctionBarrier(lambda x, z, margin: torch.linalg.vector_norm(x[:2] - z[:2]) - margin - radius,
+                              relative_degree=2)
+    swap = {"swarm.starts": [[-2.5, 0.0, 0.0, 0.0], [2.5, 0.1, 0.0, 0.0]],
+            "swarm.goals": [[2.5, 0.0, 0.0, 0.0], [-2.5, 0.1, 0.0, 0.0]]}
+    cfg = get_scenario("swarm-circle-2", mode="oracle", T=11.5, dt=0.02, **swap)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shipped = simulate(cfg).summary
+        own = simulate(cfg, barrier=barrier).summary
+    assert shipped["min_pair_distance"] < radius  # under the shipped barrier the agents pass closer
+    assert own["min_pair_distance"] >= radius, own["min_pair_distance"]  # judged on the true states
+    assert own["pair_collisions"] == 0 and own["agents_at_goal"] == 2
+    with pytest.raises(ConfigError, match="takes no user barrier"):
+        build_simulation(cfg.replace(mode="raicbf"), barrier=barrier)
+    with pytest.raises(ConfigError, match="reciprocal"):
+        build_simulation(cfg.with_overrides({"swarm.sharing": "reciprocal"}), barrier=barrier)
+
+
+def test_a_user_network_learns_in_every_agent_of_a_swarm_and_in_its_monte_carlo(tmp_path) -> None:
+    from aicbf_torch.montecarlo.runner import run_montecarlo
+    from aicbf_torch.observers.approximators import StackedModule
+
+    def make() -> torch.nn.Module:
+        return _zero_last(torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.Tanh(), torch.nn.Linear(8, 4)))
+
+    cfg = get_scenario("swarm-crossing-2", mode="aicbf", T=1.0, **{"law.alpha": 0.05})
+    swarm = build_simulation(cfg, network=make())
+    bank = swarm.sim.bank
+    assert isinstance(bank.approximator, StackedModule) and bank.approximator.user_class.endswith("Sequential")
+    assert tuple(bank.zhat.shape[:2]) == (2, 1 + cfg.n_agents)  # (B M, N): every agent observes the others
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = swarm.run()
+    assert float(bank.weight_norms().max()) > 0  # the law trained the user's network in every agent's bank
+    assert result.summary["pair_collisions"] == 0
+    rows = run_montecarlo("swarm-crossing-2", [0, 1], ["aicbf"], tmp_path / "mc", T=0.5, network=make,
+                          overrides={"law.alpha": 0.05})
+    assert len(rows) == 2 and all("pair_collisions" in r["metrics"] for r in rows)
 
 
 def test_head_on_deadlock_is_detected_and_the_detour_or_the_seeded_kick_breaks_it() -> None:

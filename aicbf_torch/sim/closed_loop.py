@@ -59,6 +59,7 @@ from .step import ControlHalf, Plant, PlantWithInside, true_pair_values
 
 if TYPE_CHECKING:
     from ..scenarios.config import ScenarioConfig
+    from .swarm import Swarm, SwarmResult
 
 
 @dataclass
@@ -155,8 +156,8 @@ def build_simulation(
     barrier: Barrier | Callable[..., torch.Tensor] | None = None,
     bank: ObserverBank | None = None,
     scenarios: Sequence[ScenarioConfig] | None = None,
-) -> Simulation:
-    """Build every part of ``config``'s run.
+) -> Simulation | Swarm:
+    """Build every part of ``config``'s run (a swarm scenario's: :func:`aicbf_torch.sim.swarm.build_swarm`).
 
     Args:
         network: a user approximator ``(..., n) -> (..., n)`` replacing ``config.observer.network``.
@@ -169,8 +170,12 @@ def build_simulation(
     """
     check_arguments(config, network=network, bank=bank, scenarios=scenarios)
     if getattr(config, "swarm", None) is not None:
-        raise ConfigError(f"scenario {config.name!r} is a swarm of controlled agents; run it with "
-                          "aicbf_torch.sim.swarm.simulate_swarm (aicbf run, aicbf compare, aicbf montecarlo)")
+        from .swarm import build_swarm
+
+        if bank is not None:
+            raise ConfigError(f"scenario {config.name!r} is a swarm: each of its agents builds its own observers of "
+                              "the others, so a bank (a checkpoint's warm start) does not apply; drop bank=")
+        return build_swarm(config, network=network, barrier=barrier, scenarios=scenarios)
     if scenarios is not None:
         batch_scenarios([config.replace(batch=1), *scenarios])  # the settings must agree with config's
         config = batch_scenarios(scenarios)
@@ -299,7 +304,8 @@ _PER_SCENARIO_KEYS = ("name", "description", "seed", "x0", "x_goal", "external",
 
 def batch_scenarios(scenarios: Sequence[ScenarioConfig]) -> ScenarioConfig:
     """The config of one batched run of ``scenarios`` (``batch = len(scenarios)``): the first one's
-    settings, with each scenario's own starts, goals and external dynamics kept per batch entry.
+    settings, with each scenario's own starts, goals and external dynamics kept per batch entry (swarm
+    scenarios: :func:`aicbf_torch.sim.swarm.batch_swarms`).
 
     Raises:
         ConfigError: the list is empty, a scenario is itself batched, or two scenarios differ in a
@@ -309,7 +315,13 @@ def batch_scenarios(scenarios: Sequence[ScenarioConfig]) -> ScenarioConfig:
     if not scenarios:
         raise ConfigError("batch_scenarios needs at least one scenario")
     first = scenarios[0]
+    if getattr(first, "swarm", None) is not None:
+        from .swarm import batch_swarms
+
+        return batch_swarms(scenarios)
     for s in scenarios:
+        if getattr(s, "swarm", None) is not None:
+            raise ConfigError(f"scenario {s.name!r} is a swarm and {first.name!r} is not; batch scenarios of one kind")
         if s.batch != 1:
             raise ConfigError(f"scenario {s.name!r} (seed {s.seed}) has batch = {s.batch}; batch distinct "
                               "scenarios of batch 1 each")
@@ -810,8 +822,9 @@ def simulate(
     bank: ObserverBank | None = None,
     progress: bool = False,
     scenarios: Sequence[ScenarioConfig] | None = None,
-) -> SimulationResult:
-    """Build and run ``config`` (see :func:`build_simulation` for the optional parts)."""
+) -> SimulationResult | SwarmResult:
+    """Build and run ``config`` (see :func:`build_simulation` for the optional parts); a swarm scenario returns
+    its :class:`~aicbf_torch.sim.swarm.SwarmResult`."""
     return build_simulation(config, network=network, barrier=barrier, bank=bank,
                             scenarios=scenarios).run(progress=progress)
 

@@ -37,13 +37,14 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 
+from ..barriers.base import Barrier, as_barrier
 from ..barriers.class_k import make_class_k
 from ..barriers.library import make_barrier
 from ..barriers.lie import BarrierRows
@@ -200,6 +201,10 @@ class Swarm:
     def m(self) -> int:
         return self.index.shape[0]
 
+    def run(self, progress: bool = False, *, record_estimates: bool = False) -> SwarmResult:
+        """Run to ``T`` (:func:`run_swarm`)."""
+        return run_swarm(self, record_estimates=record_estimates, progress=progress)
+
 
 def batch_swarms(scenarios: Sequence[SwarmConfig]) -> SwarmConfig:
     """The config of one batched run of distinct swarm scenarios (the same settings, own geometry each).
@@ -230,13 +235,26 @@ def batch_swarms(scenarios: Sequence[SwarmConfig]) -> SwarmConfig:
     return first.replace(batch=len(scenarios), batch_jitter=0.0)
 
 
-def build_swarm(config: SwarmConfig, *, scenarios: Sequence[SwarmConfig] | None = None) -> Swarm:
-    """Build every part of a swarm run (``config.batch`` copies, or one batch entry per ``scenarios``)."""
-    from .closed_loop import check_arguments
+def build_swarm(config: SwarmConfig, *, network: nn.Module | None = None,
+                barrier: Barrier | Callable[..., torch.Tensor] | None = None,
+                scenarios: Sequence[SwarmConfig] | None = None) -> Swarm:
+    """Build every part of a swarm run (``config.batch`` copies, or one batch entry per ``scenarios``).
 
-    check_arguments(config, scenarios=scenarios)
+    ``network`` and ``barrier`` are those of :func:`~aicbf_torch.sim.closed_loop.build_simulation`: a user
+    approximator for every agent's observers (one copy of its weights per (scenario, agent, observed agent)),
+    and a user one-pair barrier for every agent's rows against each agent it observes (modes ``aicbf``,
+    ``cbf`` and ``oracle``; the true-state metrics then read it too)."""
+    from .closed_loop import check_arguments, check_start_stability
+
+    check_arguments(config, network=network, scenarios=scenarios)
     if getattr(config, "swarm", None) is None:
         raise ConfigError(f"scenario {config.name!r} is not a swarm scenario; run it with aicbf_torch.sim.simulate")
+    if barrier is not None and config.mode in ROBUST_MODES:
+        raise ConfigError(f"mode {config.mode!r} builds its own robust position rows and takes no user barrier; "
+                          "pass the barrier with mode 'aicbf', 'cbf' or 'oracle'")
+    if barrier is not None and config.swarm.sharing == "reciprocal" and config.mode != "none":
+        raise ConfigError("swarm.sharing = 'reciprocal' splits the shipped position rows exactly and takes no user "
+                          "barrier; use swarm.sharing='half' or 'none' with a barrier of your own")
     if scenarios is not None:
         batch_swarms([config.replace(batch=1), *scenarios])
         config = batch_swarms(scenarios)
@@ -287,12 +305,15 @@ def build_swarm(config: SwarmConfig, *, scenarios: Sequence[SwarmConfig] | None 
     z0 = gather_neighbours(x0, e0, index)  # (B M, N, n)
     zhat0 = gather_neighbours(x0 + offset, e0 + e_offsets, index)
     flat = cfg.replace(batch=B * M)
-    bank = cfg.observer.build(B * M, M - 1 + K, zhat0=zhat0, dtype=dtype, device=device)
+    bank = cfg.observer.build(B * M, M - 1 + K, zhat0=zhat0, dtype=dtype, device=device, module=network)
+    if network is not None:
+        check_start_stability(bank)
     law, derivative = cfg.law.build(bank, cfg.dt)
     distinct = bool((x_goal != x_goal[:1]).any()) or (M > 1 and cfg.swarm.detour_angle > 0)
     nominal = PDNominal(x_goal if distinct else x_goal[0], kp=cfg.nominal_kp, kv=cfg.nominal_kv).to(**tensor)
     controller_cfg = cfg.controller_config()
-    controller = SwarmController(local, nominal, controller_cfg)
+    user_barrier = barrier if barrier is not None and cfg.mode != "none" else None
+    controller = SwarmController(local, nominal, controller_cfg, barrier=user_barrier)
     if cfg.swarm.sharing != "none" and M > 1:
         share = torch.ones(B * M, M - 1 + K, **tensor)
         share[:, : M - 1] = 0.5
@@ -300,11 +321,14 @@ def build_swarm(config: SwarmConfig, *, scenarios: Sequence[SwarmConfig] | None 
             controller.reciprocal = share < 1.0
         elif cfg.mode != "oracle":  # under half the oracle, which reads the others' accelerations, splits nothing
             controller.share = share
-    safety_barrier = make_barrier(cfg.safety_barrier_name, options=cfg.safety_barrier_options,
-                                  r_min=controller_cfg.r_min,
-                                  alpha1=make_class_k(controller_cfg.hocbf_class_k, controller_cfg.hocbf_gain),
-                                  position_indices=controller_cfg.position_indices,
-                                  velocity_indices=controller_cfg.velocity_indices)
+    if barrier is not None:
+        safety_barrier = as_barrier(barrier)
+    else:
+        safety_barrier = make_barrier(cfg.safety_barrier_name, options=cfg.safety_barrier_options,
+                                      r_min=controller_cfg.r_min,
+                                      alpha1=make_class_k(controller_cfg.hocbf_class_k, controller_cfg.hocbf_gain),
+                                      position_indices=controller_cfg.position_indices,
+                                      velocity_indices=controller_cfg.velocity_indices)
     neighbours = NeighbourDynamics(local, external_rows, index, B, local.input_dim, x0).to(**tensor)
     sim = Simulation(config=flat, local=local, external=neighbours, bank=bank, law=law if cfg.learning else None,
                      derivative=derivative, controller=controller, safety_barrier=safety_barrier, x0=x0, z0=z0,
@@ -467,10 +491,13 @@ def run_swarm(swarm: Swarm, *, record_estimates: bool = False, progress: bool = 
     return SwarmLoop(swarm, record_estimates=record_estimates).run(progress=progress)
 
 
-def simulate_swarm(config: SwarmConfig, *, scenarios: Sequence[SwarmConfig] | None = None,
-                   record_estimates: bool = False, progress: bool = False) -> SwarmResult:
+def simulate_swarm(config: SwarmConfig, *, network: nn.Module | None = None,
+                   barrier: Barrier | Callable[..., torch.Tensor] | None = None,
+                   scenarios: Sequence[SwarmConfig] | None = None, record_estimates: bool = False,
+                   progress: bool = False) -> SwarmResult:
     """Build and run a swarm scenario (see :func:`build_swarm`, :func:`run_swarm`)."""
-    return run_swarm(build_swarm(config, scenarios=scenarios), record_estimates=record_estimates, progress=progress)
+    return run_swarm(build_swarm(config, network=network, barrier=barrier, scenarios=scenarios),
+                     record_estimates=record_estimates, progress=progress)
 
 
 __all__ = ["NeighbourDynamics", "Swarm", "SwarmController", "SwarmLoop", "SwarmPlant", "SwarmResult", "batch_swarms",

@@ -24,12 +24,10 @@ import torch
 
 from ..barriers.base import Barrier
 from ..control.qp import QPResult, QPStatus
+from .metrics import OWN_BARRIER_TOL
 
 if TYPE_CHECKING:
     from ..scenarios.swarm import SwarmConfig
-
-OWN_BARRIER_TOL = 1e-6
-"""A step counts in ``own_barrier_negative_steps`` when a row's own barrier value is below ``-OWN_BARRIER_TOL``."""
 
 
 @dataclass
@@ -216,6 +214,7 @@ class SwarmMetrics:
                 cbf_relaxed_steps=int(self.relaxed[b]),
                 nonfinite_rows_steps=int(self.nonfinite[b]),
                 own_barrier_negative_steps=int(self.own_negative[b]),
+                own_barrier_tol=OWN_BARRIER_TOL,
                 max_delta=float(self.max_delta[b]),
                 collision_causes=[],
                 goal_blocked_by=[],
@@ -230,4 +229,4 @@ def _finite(v: torch.Tensor) -> float | None:
     return v if math.isfinite(v) else None
 
 
-__all__ = ["OWN_BARRIER_TOL", "SwarmMetrics", "SwarmRecord"]
+__all__ = ["SwarmMetrics", "SwarmRecord"]
