@@ -285,9 +285,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     _check_flush(args)
     cfg = _config(args)
     swarm = is_swarm(cfg)
-    if swarm and args.observer_checkpoint is not None:
-        raise ConfigError(f"--observer-checkpoint warm-starts the observers of a single-agent scenario; the swarm "
-                          f"{cfg.name} builds each agent's observers of the others itself: drop the option")
     if args.animate and not swarm:
         raise ConfigError("--animate draws swarm runs (swarm-circle-M, swarm-crossing-M, swarm-random-M); "
                           "drop it for a single-agent scenario")

@@ -125,9 +125,10 @@ def run_experiment(
     A single-agent run writes the paper's figures and streams its events while the run goes on, flushed every
     ``flush_every`` control steps (default :data:`aicbf_torch.logging.tensorboard.FLUSH_EVERY`), so TensorBoard
     shows a long run as it progresses; a batch logs its first :data:`MAX_EVENT_SCENARIOS` scenarios
-    (:func:`event_dirs`). A swarm writes ``swarm_snapshots.png``, with ``animate`` also ``swarm.gif``, and its
-    scalars after the run. ``report`` receives one line per stage (simulate, figures, animation, events) with its
-    compute time; ``summary.json`` keeps them under ``timing_s`` (``build``, ``simulate``, ``figures``,
+    (:func:`event_dirs`). A swarm streams its scalars the same way (scenario 0's,
+    :class:`~aicbf_torch.logging.swarm_figures.LiveSwarmEvents`) and writes ``swarm_snapshots.png``, with
+    ``animate`` also ``swarm.gif``. ``report`` receives one line per stage (simulate, figures, animation, events)
+    with its compute time; ``summary.json`` keeps them under ``timing_s`` (``build``, ``simulate``, ``figures``,
     ``animation``, ``events`` [s of compute time]).
     """
     from .exceptions import ConfigError
@@ -141,12 +142,18 @@ def run_experiment(
     sim = build_simulation(config, network=network, barrier=barrier, bank=bank)
     timing = {"build": time.perf_counter() - started}
     live = None
-    if out_dir is not None and tensorboard and not swarm:
+    if out_dir is not None and tensorboard:
         from .logging.tensorboard import FLUSH_EVERY, LiveEvents
 
         flush_every = FLUSH_EVERY if flush_every is None else flush_every
-        live = LiveEvents(event_dirs(out_dir, config.batch), sim.x_goal, sim.local.position_indices, flush_every,
-                          measurements=not config.sensor.perfect)
+        if swarm:
+            from .logging.swarm_figures import LiveSwarmEvents
+
+            live = LiveSwarmEvents(Path(out_dir) / "tb", config.safety_radius, sim.sim.local.position_indices,
+                                   flush_every)
+        else:
+            live = LiveEvents(event_dirs(out_dir, config.batch), sim.x_goal, sim.local.position_indices, flush_every,
+                              measurements=not config.sensor.perfect)
     what = f"{config.name} [{config.mode}]" + (f", {config.batch} scenarios" if config.batch > 1 else "")
     crowd = f"{config.n_controlled} controlled UAVs, " if swarm else ""
     say(f"simulating {what}: {crowd}{config.T:g} s of simulated time, {config.steps} steps"
@@ -154,7 +161,8 @@ def run_experiment(
     started = time.perf_counter()
     try:
         if swarm:
-            result = sim.run(progress=progress, record_estimates=animate)
+            result = sim.run(progress=progress, record_estimates=animate, on_samples=live,
+                             samples_every=live.flush_every if live else config.steps + 1)
         else:
             result = run_simulation(sim, progress=progress, on_samples=live,
                                     samples_every=live.flush_every if live else config.steps + 1)
@@ -207,19 +215,23 @@ def _single_agent_outputs(result: SimulationResult, out: Path, live, timing: dic
 def _swarm_outputs(result: SwarmResult, out: Path, live, timing: dict[str, float], say: Callable[[str], None], *,
                    figures: bool, tensorboard: bool, animate: bool) -> None:
     """The snapshot figure, the animation and the TensorBoard scalars of a swarm run (:func:`run_experiment`)."""
-    from .logging.swarm_figures import save_swarm_animation, save_swarm_snapshots, write_swarm_tensorboard
+    from .logging.swarm_figures import save_swarm_animation, save_swarm_snapshots
 
     record = result.record
     stages = ((figures, "figures", "swarm_snapshots.png",
                lambda: save_swarm_snapshots(record, out / "swarm_snapshots.png")),
-              (animate, "animation", "swarm.gif", lambda: save_swarm_animation(record, out / "swarm.gif")),
-              (tensorboard, "events", "TensorBoard scalars", lambda: write_swarm_tensorboard(record, out / "tb")))
+              (animate, "animation", "swarm.gif", lambda: save_swarm_animation(record, out / "swarm.gif")))
     for wanted, stage, what, write in stages:
         if wanted:
             started = time.perf_counter()
             write()
             timing[stage] = time.perf_counter() - started
             say(f"{stage}: {what} in {timing[stage]:.2f} s")
+    if live is not None:
+        started = time.perf_counter()
+        live.close()
+        timing["events"] = time.perf_counter() - started
+        say(f"events: finished the TensorBoard scalars in {timing['events']:.2f} s")
 
 
 def compare_modes(

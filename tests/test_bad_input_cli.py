@@ -443,7 +443,7 @@ def test_more_local_workers_than_cores_run_as_many_as_cores_and_say_so(tmp_path)
     (["run", "swarm-circle-4", "--T", "1e9"], "100000000000 steps"),
     (["compare", "swarm-circle-100000", "--T", "1"], "TB of memory"),
     (["montecarlo", "swarm-circle-20000", "--seeds", "0:2"], "the Monte Carlo's concurrent batches"),
-    (["run", "swarm-circle-2", "--T", "0.05", "--observer-checkpoint", "paper"], "drop the option"),
+    (["run", "swarm-circle-2", "--T", "0.05", "--observer-checkpoint", "paper"], "n_agents N: checkpoint 4, module 1"),
 ])
 def test_swarm_options_that_cannot_work_are_refused_before_any_folder(tmp_path, capsys, argv, named, limited_memory):
     out = tmp_path / "out"

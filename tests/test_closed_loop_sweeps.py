@@ -94,6 +94,22 @@ def test_each_configuration_is_the_montecarlo_of_its_settings_and_a_rerun_resume
     assert again["entries"] == doc["entries"]
 
 
+def test_a_swarm_family_is_ablated_like_a_single_agent_one(tmp_path):
+    doc = {"sweep": {"name": "tiny-swarm"}, "axes": {"activation": ["tanh", "sin"]},
+           "montecarlo": {"family": "swarm-crossing-2", "seeds": "0:2", "modes": ["raicbf"], "T": 0.3}}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ranked = run_closed_loop_sweep(parse_sweep(doc, source="tiny-swarm.toml"), tmp_path / "out", progress=False)
+        alone = run_montecarlo("swarm-crossing-2", [0, 1], ["raicbf"], tmp_path / "alone", T=0.3,
+                               overrides={"observer.activation": "sin"})
+    rows = [json.loads(line) for line in (tmp_path / "out" / "results.jsonl").read_text().splitlines()]
+    sin = [r for r in rows if r["settings"].get("observer.activation") == "sin"]
+    assert sorted(r["run_id"] for r in sin) == sorted(r["run_id"] for r in alone)
+    assert all("pair_collisions" in r["metrics"] for r in rows)  # the swarm's rows, judged on pairs of agents
+    assert [e["scenarios"] for e in ranked["entries"]] == [2, 2]
+    assert {e["configuration"] for e in ranked["entries"]} == {"activation=tanh", "activation=sin"}
+
+
 def _row(mode: str, seed: int, *, collided: bool, reached: bool, time: float | None) -> dict:
     metrics = {"collisions": [0] if collided else [], "reached_goal": reached, "time_to_goal": time,
                "bound_validity": None, "min_true_distance": 1.0, "own_barrier_negative_steps": 0, "qp_failures": 0,

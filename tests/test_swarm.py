@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import warnings
 
 import pytest
 import torch
 
 from aicbf_torch.barriers import FunctionBarrier
-from aicbf_torch.exceptions import ConfigError
+from aicbf_torch.exceptions import ConfigError, ShapeError
 from aicbf_torch.scenarios import family_of, get_scenario
 from aicbf_torch.scenarios.swarm import SwarmConfig, SwarmSettings
 from aicbf_torch.sim.closed_loop import batch_scenarios, build_simulation, simulate
@@ -86,9 +87,13 @@ def test_swarm_metrics_match_the_true_pair_distances() -> None:
     iu = torch.triu_indices(4, 4, 1)
     pair = d[:, iu[0], iu[1]]  # (K, pairs)
     s = res.summary
-    assert s["min_pair_distance"] == pytest.approx(float(pair.min()), abs=1e-12)
+    # judged inside the steps too: at most the least sampled distance, and no less than it minus the distance the
+    # fastest pair closes in half a step
+    v = res.record.x[:, 0, :, 2:4]
+    closing = float(torch.cdist(v, v).max()) * cfg.dt / 2
+    assert float(pair.min()) - closing <= s["min_pair_distance"] <= float(pair.min()) + 1e-12
     hit = {(int(iu[0, c]), int(iu[1, c])) for c in range(pair.shape[1]) if bool((pair[:, c] < cfg.safety_radius).any())}
-    assert {tuple(c) for c in s["collisions"]} == hit
+    assert hit <= {tuple(c) for c in s["collisions"]}
     assert s["pair_collisions"] == len(hit) > 0  # the crossing flows collide without a barrier
     assert s["collision_names"][0].startswith("UAV-")
     goal_dist = torch.linalg.vector_norm(p[-1] - res.record.x_goal[0], dim=-1)
@@ -197,6 +202,22 @@ def test_aicbf_run_of_a_swarm_writes_summary_figure_and_animation(tmp_path) -> N
     assert main(["run", "paper", "--T", "0.1", "--out", str(tmp_path / "p"), "--animate"]) == 2  # swarms only
 
 
+def test_a_pair_that_passes_through_each_other_between_two_samples_is_a_collision() -> None:
+    from aicbf_torch.sim.swarm_metrics import SwarmMetrics
+
+    cfg = get_scenario("swarm-circle-2", T=1.0, dt=0.2)
+    like = torch.zeros(2, 4, dtype=torch.float64)
+    metrics = SwarmMetrics(cfg, x_goal=like, like=like, batch=1)
+    x0 = torch.tensor([[-1.0, 0.3, 10.0, 0.0], [1.0, 0.0, -10.0, 0.0]], dtype=torch.float64)
+    x1 = torch.tensor([[1.0, 0.3, 10.0, 0.0], [-1.0, 0.0, -10.0, 0.0]], dtype=torch.float64)
+    rate = torch.tensor([[10.0, 0.0, 0.0, 0.0], [-10.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    none = torch.zeros(1, 0, 4, dtype=torch.float64)
+    metrics.update_inside(x0, x1, rate, rate, none, none, none, none, 0.4)
+    # 2.02 m apart at both samples; on the straight lines between them (exact for the cubic) 0.3 m at mid-step
+    assert float(metrics.min_pair[0]) == pytest.approx(0.3, abs=1e-12)
+    assert bool(metrics.pairs[0, 0, 1]) and float(metrics.first_collision[0]) == pytest.approx(0.4)
+
+
 def test_the_one_entry_point_runs_a_swarm_as_the_swarm_simulator() -> None:
     cfg = get_scenario("swarm-circle-3", mode="raicbf", T=0.4)
     with warnings.catch_warnings():
@@ -209,8 +230,8 @@ def test_the_one_entry_point_runs_a_swarm_as_the_swarm_simulator() -> None:
     assert batch_scenarios(configs).batch == 2
     with pytest.raises(ConfigError, match="one kind"):
         batch_scenarios([get_scenario("paper", T=0.2), configs[0]])
-    bank = get_scenario("paper", T=0.2).build_observers()
-    with pytest.raises(ConfigError, match="drop bank="):
+    bank = get_scenario("paper", T=0.2).build_observers()  # a single agent's observers of its four UAVs
+    with pytest.raises(ShapeError, match="every agent of this swarm observes its 2 others"):
         build_simulation(cfg, bank=bank)
 
 
@@ -239,6 +260,72 @@ def test_a_user_barrier_keeps_every_pair_of_a_swarm_outside_its_own_radius() -> 
         build_simulation(cfg.replace(mode="raicbf"), barrier=barrier)
     with pytest.raises(ConfigError, match="reciprocal"):
         build_simulation(cfg.with_overrides({"swarm.sharing": "reciprocal"}), barrier=barrier)
+
+
+def test_a_swarms_trained_observers_are_checkpointed_and_warm_start_it(tmp_path) -> None:
+    from aicbf_torch import save_observer
+    from aicbf_torch.cli import main
+    from aicbf_torch.training import warm_start_bank
+
+    cfg = get_scenario("swarm-crossing-2", mode="aicbf", T=1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        trained = simulate(cfg).bank
+        path = save_observer(trained, tmp_path / "swarm.safetensors", law_config=cfg.law)
+        bank = warm_start_bank(cfg, path)
+    assert float(trained.approximator.W.abs().max()) > 0  # the run learned something to carry over
+    torch.testing.assert_close(bank.approximator.W, trained.approximator.W, rtol=0, atol=0)
+    built = build_simulation(cfg, bank=bank)
+    assert built.sim.bank.approximator.W.data_ptr() == bank.approximator.W.data_ptr()
+    torch.testing.assert_close(built.sim.bank.zhat, build_simulation(cfg).sim.bank.zhat, rtol=0, atol=0)
+    with pytest.raises(ShapeError, match=r"\(B M, M - 1 \+ K\) = \(4, 1\)"):
+        build_simulation(cfg.replace(batch=2), bank=bank)
+    out = tmp_path / "run"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["run", "swarm-crossing-2", "--mode", "aicbf", "--T", "0.2", "--observer-checkpoint", str(path),
+                     "--no-figures", "--no-tensorboard", "--quiet", "--out", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text())["observer_checkpoint"]["path"] == str(path)
+
+
+def test_aicbf_compare_runs_every_mode_of_a_swarm_into_its_folder(tmp_path, capsys) -> None:
+    from aicbf_torch.cli import main
+    from aicbf_torch.experiment import COMPARE_MODES
+
+    out = tmp_path / "cmp"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["compare", "swarm-crossing-2", "--T", "0.1", "--no-figures", "--quiet", "--out", str(out)]) == 0
+    summaries = json.loads((out / "comparison.json").read_text())
+    assert sorted(summaries) == sorted(COMPARE_MODES) and all("pair_collisions" in s for s in summaries.values())
+    for mode in COMPARE_MODES:
+        assert json.loads((out / mode / "summary.json").read_text())["mode"] == mode
+        assert any((out / mode / "tb").iterdir())
+    assert "colliding_pairs=" in capsys.readouterr().out
+
+
+def test_a_swarms_events_stream_while_it_runs(tmp_path) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from aicbf_torch.logging.swarm_figures import LiveSwarmEvents
+
+    cfg = get_scenario("swarm-crossing-2", T=0.5, record_every=1)
+    live = LiveSwarmEvents(tmp_path / "tb", cfg.safety_radius, [0, 1], flush_every=10)
+    written = []
+
+    def hook(times, samples) -> None:
+        live(times, samples)
+        written.append(live.written)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = build_simulation(cfg).run(on_samples=hook, samples_every=10)
+    live.close()
+    assert written == [1, 11, 21, 31, 41, 51]  # every 10th step and the last, each sample once
+    events = EventAccumulator(str(tmp_path / "tb"))
+    events.Reload()
+    values = [e.value for e in events.Scalars("swarm/min_pair_distance")]
+    assert values == pytest.approx(result.record.min_pair_distance[:, 0].tolist(), rel=1e-6)
 
 
 def test_a_user_network_learns_in_every_agent_of_a_swarm_and_in_its_monte_carlo(tmp_path) -> None:

@@ -6,7 +6,8 @@
 - :func:`save_swarm_animation`: a GIF (matplotlib's ``PillowWriter``) of the true agents (filled) with
   every other agent's estimate of each of them drawn beside it (small rings of the same colour); needs a
   record with estimates (``record_estimates=True``).
-- :func:`write_swarm_tensorboard`: scalars ``swarm/min_pair_distance``, ``swarm/colliding_pairs`` (pairs
+- :class:`LiveSwarmEvents` (while the run goes on) and :func:`write_swarm_tensorboard` (from a finished
+  record): scalars ``swarm/min_pair_distance``, ``swarm/colliding_pairs`` (pairs
   closer than ``safety_radius`` at the sample) and ``swarm/mean_estimation_error`` (mean position error
   over agents and neighbours) per sample of scenario ``b``.
 """
@@ -25,7 +26,8 @@ from ..exceptions import ConfigError
 from ..sim.swarm import neighbour_index
 from ..sim.swarm_metrics import SwarmRecord
 
-__all__ = ["save_swarm_animation", "save_swarm_snapshots", "swarm_snapshots", "write_swarm_tensorboard"]
+__all__ = ["LiveSwarmEvents", "save_swarm_animation", "save_swarm_snapshots", "swarm_snapshots",
+           "write_swarm_tensorboard"]
 
 
 def _colors(m: int) -> list:
@@ -152,20 +154,60 @@ def save_swarm_animation(record: SwarmRecord, path: str | Path, b: int = 0, *, f
     return path
 
 
-def write_swarm_tensorboard(record: SwarmRecord, log_dir: str | Path, b: int = 0) -> Path:
-    """Scalars aggregated over agents per sample of scenario ``b`` (see the module docstring); returns the dir."""
-    from torch.utils.tensorboard import SummaryWriter
+class LiveSwarmEvents:
+    """A swarm's TensorBoard scalars (see the module docstring) written while the run goes on: pass an instance as
+    ``on_samples`` to :meth:`aicbf_torch.sim.swarm.SwarmLoop.run` with ``samples_every = flush_every``; every call
+    writes the samples recorded since the last one for scenario ``b`` and flushes them; :meth:`close` ends the file.
 
-    log_dir = Path(log_dir)
-    p = record.x[:, b][..., list(record.position_indices)]  # (K, M, 2)
-    m = p.shape[1]
-    r = float(record.meta.get("safety_radius", 0.5))
-    iu = torch.triu_indices(m, m, 1)
-    pairs = torch.cdist(p, p)[:, iu[0], iu[1]]  # (K, pairs)
-    colliding = (pairs < r).sum(-1)
-    with SummaryWriter(str(log_dir)) as writer:
-        for k in range(p.shape[0]):
-            writer.add_scalar("swarm/min_pair_distance", float(record.min_pair_distance[k, b]), k)
-            writer.add_scalar("swarm/colliding_pairs", int(colliding[k]), k)
-            writer.add_scalar("swarm/mean_estimation_error", float(record.est_error[k, b]), k)
-    return log_dir
+    Args:
+        log_dir: the event folder.
+        safety_radius: the distance below which a pair counts as colliding [m].
+        position_indices: the position entries of the state.
+        flush_every: control steps between two writes (:data:`~aicbf_torch.logging.tensorboard.FLUSH_EVERY`).
+        b: the scenario of the batch to log.
+    """
+
+    def __init__(self, log_dir: str | Path, safety_radius: float, position_indices, flush_every: int | None = None,
+                 b: int = 0) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        from .tensorboard import FLUSH_EVERY
+
+        flush_every = FLUSH_EVERY if flush_every is None else flush_every
+        if isinstance(flush_every, bool) or not isinstance(flush_every, int) or flush_every < 1:
+            raise ConfigError(f"the TensorBoard flush interval must be a positive number of steps, got "
+                              f"{flush_every!r}; e.g. {FLUSH_EVERY}")
+        self.flush_every, self.radius, self.b = flush_every, float(safety_radius), b
+        self.position_indices = list(position_indices)
+        self.log_dir = Path(log_dir)
+        self.writer = SummaryWriter(str(self.log_dir))
+        self.written = 0
+
+    def __call__(self, times, samples) -> None:
+        """Write the samples ``written:`` of ``times`` and ``samples`` (``{"x": [(B, M, n)], "min_pair": [(B,)],
+        "err": [(B,)], ...}`` per sample, as :class:`~aicbf_torch.sim.swarm_metrics.SwarmMetrics` keeps them)."""
+        b, writer = self.b, self.writer
+        for k in range(self.written, len(times)):
+            p = samples["x"][k][b][..., self.position_indices]  # (M, 2)
+            iu = torch.triu_indices(p.shape[0], p.shape[0], 1)
+            colliding = int((torch.cdist(p, p)[iu[0], iu[1]] < self.radius).sum())
+            writer.add_scalar("swarm/min_pair_distance", float(samples["min_pair"][k][b]), k)
+            writer.add_scalar("swarm/colliding_pairs", colliding, k)
+            writer.add_scalar("swarm/mean_estimation_error", float(samples["err"][k][b]), k)
+        writer.flush()
+        self.written = len(times)
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+def write_swarm_tensorboard(record: SwarmRecord, log_dir: str | Path, b: int = 0) -> Path:
+    """Scalars aggregated over agents per sample of scenario ``b`` of a finished run (see the module docstring);
+    returns the dir."""
+    events = LiveSwarmEvents(log_dir, float(record.meta.get("safety_radius", 0.5)), record.position_indices, b=b)
+    try:
+        events(list(record.t.tolist()), {"x": list(record.x), "min_pair": list(record.min_pair_distance),
+                                         "err": list(record.est_error)})
+    finally:
+        events.close()
+    return events.log_dir

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -30,6 +31,12 @@ from ..exceptions import ConfigError
 from ..laws.config import LawConfig
 from ..observers.config import FULL_STATE_C, POSITIONS_C, ObserverConfig
 from .config import ExternalConfig, ScenarioConfig
+
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
+
+    from ..observers.bank import ObserverBank
 
 SHARING = ("half", "reciprocal", "none")
 """How an agent shares a row with another controlled agent (no agent hears from another; the split assumes that
@@ -151,6 +158,13 @@ class SwarmConfig(ScenarioConfig):
     @property
     def agent_names(self) -> list[str]:
         return self.swarm.names or [f"UAV-{i + 1}" for i in range(self.n_controlled)]
+
+    def build_observers(self, zhat0: torch.Tensor | None = None, module: nn.Module | None = None) -> ObserverBank:
+        """Every agent's observer bank of the others: ``batch M`` banks (agent-major per scenario) of the
+        ``M - 1 + K`` agents each observes (:func:`~aicbf_torch.sim.swarm.gather_neighbours`)."""
+        m = self.n_controlled
+        return self.observer.build(self.batch * m, m - 1 + self.n_agents, zhat0=zhat0, dtype=self.torch_dtype,
+                                   device=self.device, module=module)
 
 
 def swarm_family_of(name: str) -> tuple[str, int, bool] | None:

@@ -172,10 +172,7 @@ def build_simulation(
     if getattr(config, "swarm", None) is not None:
         from .swarm import build_swarm
 
-        if bank is not None:
-            raise ConfigError(f"scenario {config.name!r} is a swarm: each of its agents builds its own observers of "
-                              "the others, so a bank (a checkpoint's warm start) does not apply; drop bank=")
-        return build_swarm(config, network=network, barrier=barrier, scenarios=scenarios)
+        return build_swarm(config, network=network, barrier=barrier, bank=bank, scenarios=scenarios)
     if scenarios is not None:
         batch_scenarios([config.replace(batch=1), *scenarios])  # the settings must agree with config's
         config = batch_scenarios(scenarios)

@@ -53,8 +53,10 @@ from ..control.nominal import PDNominal
 from ..control.qp import QPResult
 from ..dynamics.external import ExternalUAVs
 from ..dynamics.local import LOCAL_MODELS
-from ..exceptions import ConfigError
+from ..exceptions import ConfigError, ShapeError
+from ..laws.base import ObserverLaw
 from ..modes import ROBUST_MODES
+from ..observers.bank import ObserverBank
 from ..resources import check_resources
 from .closed_loop import ControlStep, Simulation, build_sensor, control_step, differing_setting, prepare, read_outputs
 from .integrators import INTEGRATORS
@@ -201,9 +203,12 @@ class Swarm:
     def m(self) -> int:
         return self.index.shape[0]
 
-    def run(self, progress: bool = False, *, record_estimates: bool = False) -> SwarmResult:
-        """Run to ``T`` (:func:`run_swarm`)."""
-        return run_swarm(self, record_estimates=record_estimates, progress=progress)
+    def run(self, progress: bool = False, *, record_estimates: bool = False,
+            on_samples: Callable[[list[float], dict[str, list[torch.Tensor]]], None] | None = None,
+            samples_every: int = 100) -> SwarmResult:
+        """Run to ``T`` (:meth:`SwarmLoop.run`)."""
+        return SwarmLoop(self, record_estimates=record_estimates).run(progress=progress, on_samples=on_samples,
+                                                                      samples_every=samples_every)
 
 
 def batch_swarms(scenarios: Sequence[SwarmConfig]) -> SwarmConfig:
@@ -236,17 +241,20 @@ def batch_swarms(scenarios: Sequence[SwarmConfig]) -> SwarmConfig:
 
 
 def build_swarm(config: SwarmConfig, *, network: nn.Module | None = None,
-                barrier: Barrier | Callable[..., torch.Tensor] | None = None,
+                barrier: Barrier | Callable[..., torch.Tensor] | None = None, bank: ObserverBank | None = None,
                 scenarios: Sequence[SwarmConfig] | None = None) -> Swarm:
     """Build every part of a swarm run (``config.batch`` copies, or one batch entry per ``scenarios``).
 
     ``network`` and ``barrier`` are those of :func:`~aicbf_torch.sim.closed_loop.build_simulation`: a user
     approximator for every agent's observers (one copy of its weights per (scenario, agent, observed agent)),
     and a user one-pair barrier for every agent's rows against each agent it observes (modes ``aicbf``,
-    ``cbf`` and ``oracle``; the true-state metrics then read it too)."""
+    ``cbf`` and ``oracle``; the true-state metrics then read it too). ``bank``: every agent's observers warm-started
+    (:meth:`~aicbf_torch.scenarios.swarm.SwarmConfig.build_observers`' shape ``(B M, M - 1 + K)``, e.g. the trained
+    bank of an earlier run of this swarm, ``result.bank``, or one loaded from its checkpoint); its estimates are reset
+    to the scenario's."""
     from .closed_loop import check_arguments, check_start_stability
 
-    check_arguments(config, network=network, scenarios=scenarios)
+    check_arguments(config, network=network, bank=bank, scenarios=scenarios)
     if getattr(config, "swarm", None) is None:
         raise ConfigError(f"scenario {config.name!r} is not a swarm scenario; run it with aicbf_torch.sim.simulate")
     if barrier is not None and config.mode in ROBUST_MODES:
@@ -305,9 +313,18 @@ def build_swarm(config: SwarmConfig, *, network: nn.Module | None = None,
     z0 = gather_neighbours(x0, e0, index)  # (B M, N, n)
     zhat0 = gather_neighbours(x0 + offset, e0 + e_offsets, index)
     flat = cfg.replace(batch=B * M)
-    bank = cfg.observer.build(B * M, M - 1 + K, zhat0=zhat0, dtype=dtype, device=device, module=network)
-    if network is not None:
-        check_start_stability(bank)
+    if bank is None:
+        bank = cfg.observer.build(B * M, M - 1 + K, zhat0=zhat0, dtype=dtype, device=device, module=network)
+        if network is not None:
+            check_start_stability(bank)
+    else:
+        bank = bank.to(**tensor)
+        if (bank.batch, bank.n_agents) != (B * M, M - 1 + K):
+            raise ShapeError(f"the given observer bank is for (B, N) = {(bank.batch, bank.n_agents)}; every agent of "
+                             f"this swarm observes its {M - 1 + K} others, so the swarm needs (B M, M - 1 + K) = "
+                             f"{(B * M, M - 1 + K)}: build it with config.build_observers() or warm-start it from a "
+                             "checkpoint of this swarm")
+        bank.reset(zhat0)
     law, derivative = cfg.law.build(bank, cfg.dt)
     distinct = bool((x_goal != x_goal[:1]).any()) or (M > 1 and cfg.swarm.detour_angle > 0)
     nominal = PDNominal(x_goal if distinct else x_goal[0], kp=cfg.nominal_kp, kv=cfg.nominal_kv).to(**tensor)
@@ -364,12 +381,15 @@ def _repeat(t: torch.Tensor, m: int, per_scenario: bool) -> torch.Tensor:
 
 @dataclass
 class SwarmResult:
-    """A finished swarm run: its record, one summary per batch entry, the wall time."""
+    """A finished swarm run: its record, one summary per batch entry, the wall time, and every agent's trained
+    observer bank and law (``bank`` of batch ``B M``: ``save_observer(result.bank, path)`` checkpoints it)."""
 
     config: SwarmConfig
     record: SwarmRecord
     summaries: list[dict]
     wall_time_s: float
+    bank: ObserverBank | None = None
+    law: ObserverLaw | None = None
 
     @property
     def summary(self) -> dict:
@@ -457,17 +477,25 @@ class SwarmLoop:
     def advance(self) -> None:
         """Integrate one step ``dt`` with the inputs of the last :meth:`control` held."""
         swarm, bank, step = self.swarm, self.swarm.sim.bank, self.last
+        plant, u = swarm.plant, step.result.u
         tt = torch.tensor(self.t, dtype=self.x.dtype, device=self.x.device)
-        e_dot = swarm.plant.external_rate(self.e, tt)
-        self.x, self.e, zhat_next = swarm.plant(self.x, self.e, bank.zhat, step.result.u, tt, e_dot, step.zhat_dot,
-                                                self.held)
+        x0, e0 = self.x, self.e
+        e_dot = plant.external_rate(e0, tt)
+        self.x, self.e, zhat_next = plant(x0, e0, bank.zhat, u, tt, e_dot, step.zhat_dot, self.held)
         bank.zhat.copy_(zhat_next)
-        swarm.neighbours.held.copy_(step.result.u)
+        swarm.neighbours.held.copy_(u)
+        t_next = torch.tensor(self.t + swarm.config.dt, dtype=self.x.dtype, device=self.x.device)
+        self.metrics.update_inside(x0, self.x, plant.local(x0, u), plant.local(self.x, u), e0, self.e, e_dot,
+                                   plant.external_rate(self.e, t_next), self.t)
         self.k += 1
         self.t = self.k * swarm.config.dt
 
-    def run(self, progress: bool = False) -> SwarmResult:
-        """Run to ``T`` and return the result."""
+    def run(self, progress: bool = False, *,
+            on_samples: Callable[[list[float], dict[str, list[torch.Tensor]]], None] | None = None,
+            samples_every: int = 100) -> SwarmResult:
+        """Run to ``T`` and return the result. ``on_samples(times, samples)`` is called every ``samples_every``
+        steps and after the last one with the samples recorded so far (``times`` [s], ``{field: [(B, ...)]}``,
+        both growing; e.g. :class:`aicbf_torch.logging.swarm_figures.LiveSwarmEvents`)."""
         cfg = self.swarm.config
         steps = cfg.steps
         iterator = range(self.k, steps + 1)
@@ -478,12 +506,15 @@ class SwarmLoop:
         started = time.perf_counter()
         for k in iterator:
             self.control()
+            if on_samples is not None and (k % samples_every == 0 or k == steps):
+                on_samples(self.metrics.sample_t, self.metrics.samples)
             if k == steps:
                 break
             self.advance()
         wall = time.perf_counter() - started
         summaries = self.metrics.summaries(wall_time_s=wall, configs=self.swarm.configs)
-        return SwarmResult(cfg, self.metrics.record(), summaries, wall)
+        sim = self.swarm.sim
+        return SwarmResult(cfg, self.metrics.record(), summaries, wall, bank=sim.bank, law=sim.law)
 
 
 def run_swarm(swarm: Swarm, *, record_estimates: bool = False, progress: bool = False) -> SwarmResult:
@@ -492,11 +523,11 @@ def run_swarm(swarm: Swarm, *, record_estimates: bool = False, progress: bool = 
 
 
 def simulate_swarm(config: SwarmConfig, *, network: nn.Module | None = None,
-                   barrier: Barrier | Callable[..., torch.Tensor] | None = None,
+                   barrier: Barrier | Callable[..., torch.Tensor] | None = None, bank: ObserverBank | None = None,
                    scenarios: Sequence[SwarmConfig] | None = None, record_estimates: bool = False,
                    progress: bool = False) -> SwarmResult:
     """Build and run a swarm scenario (see :func:`build_swarm`, :func:`run_swarm`)."""
-    return run_swarm(build_swarm(config, network=network, barrier=barrier, scenarios=scenarios),
+    return run_swarm(build_swarm(config, network=network, barrier=barrier, bank=bank, scenarios=scenarios),
                      record_estimates=record_estimates, progress=progress)
 
 

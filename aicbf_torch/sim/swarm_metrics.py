@@ -7,6 +7,10 @@ Per batch entry (scenario):
   ``collision_names``); pairs with an external agent ``(i, k)`` in ``external_collisions``.
 - **min pair distance**: the smallest true distance between two controlled agents (``min_pair_distance``)
   and between any two agents, external ones included (``min_true_distance``).
+
+Distances and collisions are judged on the continuous trajectories, as for a single agent: at every sample and
+inside every integration step (:meth:`SwarmMetrics.update_inside`, the cubic Hermite interpolants of
+:func:`~aicbf_torch.sim.metrics.distances_inside`); ``collision_steps`` counts the samples with a pair in contact.
 - **success** (``reached_goal``): every controlled agent within ``goal_tolerance`` of its goal at ``T``.
 - **time to goal** per agent: the first time it came within ``goal_tolerance`` (``None``: never);
   ``time_to_goal`` is the swarm's, the last agent's (``None`` unless every agent arrived).
@@ -24,7 +28,7 @@ import torch
 
 from ..barriers.base import Barrier
 from ..control.qp import QPResult, QPStatus
-from .metrics import OWN_BARRIER_TOL
+from .metrics import OWN_BARRIER_TOL, distances_inside
 
 if TYPE_CHECKING:
     from ..scenarios.swarm import SwarmConfig
@@ -159,6 +163,42 @@ class SwarmMetrics:
             self.samples["err"].append(step_err.clone())
             if self.record_estimates:
                 self.samples["zhat"].append(zhat.reshape(B, M, *zhat.shape[1:]).clone())
+
+    def update_inside(self, x0: torch.Tensor, x1: torch.Tensor, x0_dot: torch.Tensor, x1_dot: torch.Tensor,
+                      e0: torch.Tensor, e1: torch.Tensor, e0_dot: torch.Tensor, e1_dot: torch.Tensor, t: float) -> None:
+        """Fold in the least true distances inside an integration step that began at ``t``, from the controlled
+        states ``x (B M, n)`` and the external ones ``e (B, K, n)`` with their rates at the step's start (``0``)
+        and end (``1``)."""
+        B, M, K, pos = self.B, self.M, self.K, self.pos
+
+        def own(a: torch.Tensor) -> torch.Tensor:  # (B M, k)
+            return a[:, pos]
+
+        def crowd(a: torch.Tensor) -> torch.Tensor:  # (B, A, n) -> every agent's view of the A agents (B M, A, k)
+            return a[..., pos].repeat_interleave(M, dim=0)
+
+        ends = (own(x0), own(x1), own(x0_dot), own(x1_dot))
+        step = torch.full((B,), math.inf, dtype=x0.dtype, device=x0.device)
+        hit = torch.zeros(B, dtype=torch.bool, device=x0.device)
+        if M > 1:
+            others = [crowd(a.reshape(B, M, -1)) for a in (x0, x1, x0_dot, x1_dot)]
+            d = distances_inside(*ends, *others, self.dt).reshape(B, M, M)
+            d = torch.where(self.upper, d, torch.full_like(d, math.inf))
+            pair_min = d.flatten(1).amin(-1)
+            self.min_pair = torch.minimum(self.min_pair, pair_min)
+            self.pairs |= d < self.r
+            step = torch.minimum(step, pair_min)
+            hit |= (d < self.r).flatten(1).any(-1)
+        if K:
+            externals = [crowd(a) for a in (e0, e1, e0_dot, e1_dot)]
+            de = distances_inside(*ends, *externals, self.dt).reshape(B, M, K)
+            self.ext_pairs |= de < self.r
+            step = torch.minimum(step, de.flatten(1).amin(-1))
+            hit |= (de < self.r).flatten(1).any(-1)
+        self.min_any = torch.minimum(self.min_any, step)
+        hit = hit.cpu()
+        self.first_collision = torch.where(hit & self.first_collision.isnan(), torch.tensor(t, dtype=x0.dtype),
+                                           self.first_collision)
 
     def record(self) -> SwarmRecord:
         s = self.samples

@@ -581,11 +581,6 @@ def _montecarlo_spec(table: dict[str, Any], where: str) -> MonteCarloSpec:
         if not isinstance(family, str):
             raise SweepError(f"montecarlo.family = {family!r}; give a family name, e.g. \"random\"")
         require_family(family)
-        from ..scenarios.swarm import swarm_family_of
-
-        if swarm_family_of(family) is not None:
-            raise SweepError(f"montecarlo.family = {family!r} is a swarm family; closed-loop ablations run the "
-                             "single-agent families (random, random-N, maneuver, each also /full-output)")
         raw = table["seeds"]
         bad_seeds = SweepError(f"montecarlo.seeds = {raw!r}; give \"A:B\" (A to B - 1) or distinct integers >= 0, "
                                "e.g. \"0:200\"")
