@@ -18,6 +18,8 @@ from .modes import MODES, ROBUST_MODES
 from .outputs import Owner, check_output_file, output_path, prepare_output_dir
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator
+
     from .scenarios.config import ScenarioConfig
 
 
@@ -254,21 +256,20 @@ def _check_flush(args: argparse.Namespace) -> None:
 
 
 @contextlib.contextmanager
-def _run_folder(args: argparse.Namespace, cfg, kind: str, key_parts: dict, *, copies: int = 1,
-                what: str = "the run"):
-    """The folder of an ``aicbf run`` or ``aicbf compare`` (``kind``): the sizes checked before any work, the folder
-    prepared (refused when it holds another run, see :func:`aicbf_torch.incomplete.prepare_run_dir`), its free
-    space checked against ``copies`` runs' outputs, and the folder marked incomplete until the body ends."""
+def _run_folder(args: argparse.Namespace, cfg: ScenarioConfig, kind: str, key_parts: dict,
+                outputs: list[bool], *, copies: int = 1, what: str = "the run") -> Iterator[Path]:
+    """The folder of an ``aicbf run`` or ``aicbf compare`` (``kind``): the folder prepared under the run's key
+    (``key_parts`` and the ``outputs`` flags; refused when it holds another run, see
+    :func:`aicbf_torch.incomplete.prepare_run_dir`), its free space checked against ``copies`` runs' outputs
+    (``what`` names them in the message), and the folder marked incomplete until the body ends."""
     from .incomplete import prepare_run_dir, run_key, run_until_done
-    from .resources import check_free_space, check_resources, estimate_output_bytes
+    from .resources import check_free_space, estimate_output_bytes
 
-    check_resources(cfg)
-    key = run_key(kind, {"config": cfg.to_dict(), **key_parts,
-                         "outputs": [args.no_figures, args.no_tensorboard, bool(getattr(args, "animate", False))]})
+    key = run_key(kind, {"config": cfg.to_dict(), **key_parts, "outputs": outputs})
     default = _default_out(args.scenario, cfg.mode if kind == "run" else kind)
     out = prepare_run_dir(default if args.out is None else args.out, key, overwrite=args.overwrite)
     need = copies * estimate_output_bytes(cfg, figures=not args.no_figures, tensorboard=not args.no_tensorboard)
-    check_free_space(out, need, **({} if copies == 1 else {"what": what}))
+    check_free_space(out, need, what=what)
     with run_until_done(out, key, f"aicbf {kind} {args.scenario}"):
         yield out
 
@@ -281,6 +282,7 @@ SWARM_SUMMARY_KEYS = ("scenario", "mode", "n_agents", "pair_collisions", "collis
 
 def cmd_run(args: argparse.Namespace) -> int:
     from .experiment import is_swarm, run_experiment
+    from .resources import check_resources
 
     _check_flush(args)
     cfg = _config(args)
@@ -291,18 +293,23 @@ def cmd_run(args: argparse.Namespace) -> int:
     if (not swarm and cfg.mode in ROBUST_MODES and not cfg.sensor.perfect
             and not any(item.split("=", 1)[0].strip() == "robust.compare_estimators" for item in args.set or [])):
         cfg = cfg.with_overrides({"robust.compare_estimators": True})  # fig_sensor shows every estimator
+    check_resources(cfg)  # sizes that cannot run are refused before any bank or folder is built
     bank = None
     if args.observer_checkpoint is not None:
         from .training import warm_start_bank
 
         bank = warm_start_bank(cfg, args.observer_checkpoint)  # a damaged checkpoint is refused before any folder
-    with _run_folder(args, cfg, "run", {"checkpoint": args.observer_checkpoint}) as out:
+    key = {"checkpoint": args.observer_checkpoint} if not swarm or bank is not None else {}
+    outputs = [args.no_figures, args.no_tensorboard] + ([args.animate] if swarm else [])
+    with _run_folder(args, cfg, "run", key, outputs) as out:
         result = run_experiment(cfg, out, bank=bank, figures=not args.no_figures,
                                 tensorboard=not args.no_tensorboard, animate=args.animate, progress=not args.quiet,
                                 flush_every=args.tb_flush_every, report=_stage_printer(args))
     summaries = getattr(result, "summaries", None) or [result.summary]
     if swarm:
         print(json.dumps({k: result.summary[k] for k in SWARM_SUMMARY_KEYS}, indent=2))
+        if len(summaries) > 1:
+            print(f"scenario 0 of {len(summaries)}; summary.json holds every one under 'batch'")
     elif len(summaries) > 1:
         print(batch_table(summaries))
     else:
@@ -325,11 +332,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from .experiment import COMPARE_MODES, compare_modes, is_swarm
+    from .resources import check_resources
 
     _check_flush(args)
     cfg = _config(args)
     swarm = is_swarm(cfg)
-    with _run_folder(args, cfg, "compare", {}, copies=len(COMPARE_MODES), what="the comparison") as out:
+    check_resources(cfg)
+    with _run_folder(args, cfg, "compare", {}, [args.no_figures, args.no_tensorboard], copies=len(COMPARE_MODES),
+                     what="the comparison") as out:
         results = compare_modes(cfg, out, figures=not args.no_figures, tensorboard=not args.no_tensorboard,
                                 progress=not args.quiet, flush_every=args.tb_flush_every,
                                 report=_stage_printer(args))
@@ -360,9 +370,12 @@ def cmd_train_observer(args: argparse.Namespace) -> int:
     out = check_output_file(args.out, "--out")
     summary = train_observer(cfg, out, progress=not args.quiet)
 
-    print(f"saved the trained observers of {cfg.name} to {args.out} "
-          "(final |z - zhat|: " + ", ".join(f"UAV-{i + 1} {e:.4f}" for i, e in enumerate(summary["final_est_error"]))
-          + ")")
+    if "final_est_error" in summary:
+        errors = ", ".join(f"UAV-{i + 1} {e:.4f}" for i, e in enumerate(summary["final_est_error"]))
+        print(f"saved the trained observers of {cfg.name} to {args.out} (final |z - zhat|: {errors})")
+    else:  # a swarm: every agent's observers of the others
+        print(f"saved every agent's trained observers of the swarm {cfg.name} to {args.out} (mean position error "
+              f"|p - phat| over the run {summary['est_error_mean']:.4f} m)")
     return 0
 
 

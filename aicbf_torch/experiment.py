@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
@@ -16,6 +17,10 @@ from .observers.bank import ObserverBank
 from .scenarios.config import ScenarioConfig
 from .sim.closed_loop import SimulationResult, build_simulation, run_simulation
 from .sim.swarm import SwarmResult
+
+if TYPE_CHECKING:
+    from .logging.swarm_figures import LiveSwarmEvents
+    from .logging.tensorboard import LiveEvents
 
 MAX_EVENT_SCENARIOS = 16
 """A batch writes TensorBoard events for its first this many scenarios (``tb/scenario_<b>``); every scenario's
@@ -178,12 +183,17 @@ def run_experiment(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     outputs = _swarm_outputs if swarm else _single_agent_outputs
-    outputs(result, out, live, timing, say, figures=figures, tensorboard=tensorboard, animate=animate)
+    try:
+        outputs(result, out, live, timing, say, figures=figures, tensorboard=tensorboard, animate=animate)
+    except BaseException:
+        if live is not None:
+            live.close()
+        raise
     write_json(out / "summary.json", summary_document(result, timing))
     return result
 
 
-def _single_agent_outputs(result: SimulationResult, out: Path, live, timing: dict[str, float],
+def _single_agent_outputs(result: SimulationResult, out: Path, live: LiveEvents | None, timing: dict[str, float],
                           say: Callable[[str], None], *, figures: bool, tensorboard: bool, animate: bool) -> None:
     """The paper's figures and the end of the streamed events of a single-agent run (:func:`run_experiment`)."""
     config = result.config
@@ -212,7 +222,8 @@ def _single_agent_outputs(result: SimulationResult, out: Path, live, timing: dic
         say(f"events: finished {len(live.logs)} TensorBoard run(s) in {timing['events']:.2f} s{more}")
 
 
-def _swarm_outputs(result: SwarmResult, out: Path, live, timing: dict[str, float], say: Callable[[str], None], *,
+def _swarm_outputs(result: SwarmResult, out: Path, live: LiveSwarmEvents | None, timing: dict[str, float],
+                   say: Callable[[str], None], *,
                    figures: bool, tensorboard: bool, animate: bool) -> None:
     """The snapshot figure, the animation and the TensorBoard scalars of a swarm run (:func:`run_experiment`)."""
     from .logging.swarm_figures import save_swarm_animation, save_swarm_snapshots

@@ -52,6 +52,9 @@ def train_observer(
     from .sim.closed_loop import simulate
 
     cfg = _scenario(config, overrides)
+    if getattr(cfg, "swarm", None) is not None and (scenario is not None or agents is not None):
+        raise ConfigError(f"scenario {cfg.name!r} is a swarm: its checkpoint holds every agent's observers of the "
+                          "others (batch B M), saved whole; drop scenario= and agents=")
     if scenario is not None and (int(scenario) != scenario or not 0 <= scenario < cfg.batch):
         raise ConfigError(f"scenario index {scenario!r} is out of range; the run has batch = {cfg.batch}")
     if not cfg.learning:
@@ -90,7 +93,8 @@ def warm_start_bank(config: Any, checkpoint_path: str | os.PathLike, *, module: 
     (batch, agents, dtype, device, seed), then :func:`load_into` copies the checkpoint in, so a
     checkpoint of another architecture or other ``A, C, H`` (e.g. ``paper`` vs
     ``paper/full-output``) is refused with every mismatch listed. A checkpoint with ``B = 1``
-    broadcasts to the scenario's ``batch``. Pass the result as ``simulate(config, bank=bank)``; the
+    broadcasts to the scenario's ``batch``; a swarm's holds ``B M`` banks (every agent's of the others) and
+    warm-starts a run of the same ``batch`` and agents. Pass the result as ``simulate(config, bank=bank)``; the
     simulator resets the estimates to the scenario's initial estimates and keeps the weights. The
     scenario's own law settings apply during the run.
     """

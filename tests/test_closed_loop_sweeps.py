@@ -108,6 +108,8 @@ def test_a_swarm_family_is_ablated_like_a_single_agent_one(tmp_path):
     assert all("pair_collisions" in r["metrics"] for r in rows)  # the swarm's rows, judged on pairs of agents
     assert [e["scenarios"] for e in ranked["entries"]] == [2, 2]
     assert {e["configuration"] for e in ranked["entries"]} == {"activation=tanh", "activation=sin"}
+    with pytest.raises(SweepError, match="is a swarm: a plain sweep measures one agent's estimates"):
+        parse_sweep({"sweep": {"name": "plain", "scenario": "swarm-crossing-2"}, "axes": {"width": [8, 16]}})
 
 
 def _row(mode: str, seed: int, *, collided: bool, reached: bool, time: float | None) -> dict:

@@ -256,6 +256,8 @@ def test_a_user_barrier_keeps_every_pair_of_a_swarm_outside_its_own_radius() -> 
     assert shipped["min_pair_distance"] < radius  # under the shipped barrier the agents pass closer
     assert own["min_pair_distance"] >= radius, own["min_pair_distance"]  # judged on the true states
     assert own["pair_collisions"] == 0 and own["agents_at_goal"] == 2
+    # the summary's true h is the user's barrier (distance - 4 m; at the samples, the distance also inside the steps)
+    assert own["min_true_h"] >= 0 and own["min_true_h"] == pytest.approx(own["min_pair_distance"] - radius, abs=1e-3)
     with pytest.raises(ConfigError, match="takes no user barrier"):
         build_simulation(cfg.replace(mode="raicbf"), barrier=barrier)
     with pytest.raises(ConfigError, match="reciprocal"):
@@ -265,7 +267,7 @@ def test_a_user_barrier_keeps_every_pair_of_a_swarm_outside_its_own_radius() -> 
 def test_a_swarms_trained_observers_are_checkpointed_and_warm_start_it(tmp_path) -> None:
     from aicbf_torch import save_observer
     from aicbf_torch.cli import main
-    from aicbf_torch.training import warm_start_bank
+    from aicbf_torch.training import train_observer, warm_start_bank
 
     cfg = get_scenario("swarm-crossing-2", mode="aicbf", T=1.0)
     with warnings.catch_warnings():
@@ -286,6 +288,13 @@ def test_a_swarms_trained_observers_are_checkpointed_and_warm_start_it(tmp_path)
         assert main(["run", "swarm-crossing-2", "--mode", "aicbf", "--T", "0.2", "--observer-checkpoint", str(path),
                      "--no-figures", "--no-tensorboard", "--quiet", "--out", str(out)]) == 0
     assert json.loads((out / "summary.json").read_text())["observer_checkpoint"]["path"] == str(path)
+    trained_by_cli = tmp_path / "cli.safetensors"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["train-observer", "swarm-crossing-2", "--T", "0.2", "--quiet", "--out", str(trained_by_cli)]) == 0
+        assert tuple(warm_start_bank(cfg, trained_by_cli).approximator.W.shape[:2]) == (2, 1)
+    with pytest.raises(ConfigError, match="saved whole"):
+        train_observer(cfg, tmp_path / "one.safetensors", scenario=0)
 
 
 def test_aicbf_compare_runs_every_mode_of_a_swarm_into_its_folder(tmp_path, capsys) -> None:
@@ -298,10 +307,23 @@ def test_aicbf_compare_runs_every_mode_of_a_swarm_into_its_folder(tmp_path, caps
         assert main(["compare", "swarm-crossing-2", "--T", "0.1", "--no-figures", "--quiet", "--out", str(out)]) == 0
     summaries = json.loads((out / "comparison.json").read_text())
     assert sorted(summaries) == sorted(COMPARE_MODES) and all("pair_collisions" in s for s in summaries.values())
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
     for mode in COMPARE_MODES:
         assert json.loads((out / mode / "summary.json").read_text())["mode"] == mode
-        assert any((out / mode / "tb").iterdir())
+        events = EventAccumulator(str(out / mode / "tb"))
+        events.Reload()
+        steps = [e.step for e in events.Scalars("swarm/min_pair_distance")]
+        assert steps == list(range(0, 101, 10))  # every sample streamed, at simulated ms (dt = 0.01 s)
     assert "colliding_pairs=" in capsys.readouterr().out
+
+
+def test_the_gymnasium_environment_refuses_a_swarm_by_its_agent_count() -> None:
+    pytest.importorskip("gymnasium")
+    from aicbf_torch.envs import AICBFEnv
+
+    with pytest.raises(ConfigError, match="has 3 controlled agents, and AICBFEnv is the world of one"):
+        AICBFEnv("swarm-circle-3")
 
 
 def test_a_swarms_events_stream_while_it_runs(tmp_path) -> None:
@@ -448,3 +470,16 @@ def test_swarm_T_grows_with_the_crowd_and_is_the_montecarlo_default() -> None:
     assert {get_scenario("swarm-circle-16", seed=s).T for s in range(5)} == {times[2]}  # the same for every seed
     assert default_T("swarm-circle-16") == times[2] and default_T("swarm-circle-16/full-output") == times[2]
     assert default_T("random") == default_T("maneuver-6") == SINGLE_AGENT_T
+
+
+def test_a_swarm_scenario_whose_agent_hits_an_external_agent_counts_as_a_collision() -> None:
+    from aicbf_torch.montecarlo.stats import aggregate
+
+    def row(pairs: list, external: list) -> dict:
+        return {"metrics": {"collisions": pairs, "external_collisions": external, "reached_goal": True,
+                            "time_to_goal": 1.0, "bound_validity": None, "min_true_distance": 0.1,
+                            "own_barrier_negative_steps": 0, "qp_failures": 0, "cbf_relaxed_steps": 0,
+                            "goal_blocked_by": []}}
+
+    a = aggregate([row([], []), row([], [[0, 1]]), row([[0, 1]], [])])
+    assert a["collisions"] == 2 and a["collision_rate"] == pytest.approx(2 / 3)

@@ -117,6 +117,10 @@ class AICBFEnv(gym.Env[np.ndarray, np.ndarray]):
         self.collision_penalty = float(collision_penalty)
         self.np_dtype = np.dtype(dtype)
         self.config = self._episode_config(0)  # checks the name and overrides now
+        if getattr(self.config, "swarm", None) is not None:
+            raise ConfigError(f"scenario {scenario!r} has {self.config.n_controlled} controlled agents, and AICBFEnv "
+                              "is the world of one (a gymnasium environment takes one agent's action); run a swarm "
+                              "with simulate(get_scenario(name)) or aicbf run")
         self.dims = _dims(self.config)
         n, m, N, p = self.dims
         low, high = self._input_box(self.config)

@@ -9,11 +9,13 @@
 - :class:`LiveSwarmEvents` (while the run goes on) and :func:`write_swarm_tensorboard` (from a finished
   record): scalars ``swarm/min_pair_distance``, ``swarm/colliding_pairs`` (pairs
   closer than ``safety_radius`` at the sample) and ``swarm/mean_estimation_error`` (mean position error
-  over agents and neighbours) per sample of scenario ``b``.
+  over agents and neighbours) per sample of scenario ``b`` (of a batch, scenario 0 by default), at steps of
+  simulated milliseconds.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -167,8 +169,8 @@ class LiveSwarmEvents:
         b: the scenario of the batch to log.
     """
 
-    def __init__(self, log_dir: str | Path, safety_radius: float, position_indices, flush_every: int | None = None,
-                 b: int = 0) -> None:
+    def __init__(self, log_dir: str | Path, safety_radius: float, position_indices: Sequence[int],
+                 flush_every: int | None = None, b: int = 0) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
         from .tensorboard import FLUSH_EVERY
@@ -183,17 +185,22 @@ class LiveSwarmEvents:
         self.writer = SummaryWriter(str(self.log_dir))
         self.written = 0
 
-    def __call__(self, times, samples) -> None:
-        """Write the samples ``written:`` of ``times`` and ``samples`` (``{"x": [(B, M, n)], "min_pair": [(B,)],
-        "err": [(B,)], ...}`` per sample, as :class:`~aicbf_torch.sim.swarm_metrics.SwarmMetrics` keeps them)."""
+    def __call__(self, times: Sequence[float], samples: Mapping[str, Sequence[torch.Tensor]]) -> None:
+        """Write the samples ``written:`` of ``times`` [s] and ``samples`` (``{"x": [(B, M, n)], "min_pair": [(B,)],
+        "err": [(B,)], ...}`` per sample, as :class:`~aicbf_torch.sim.swarm_metrics.SwarmMetrics` keeps them), at
+        TensorBoard steps of simulated milliseconds as a single agent's events
+        (:func:`~aicbf_torch.logging.tensorboard.time_step`)."""
+        from .tensorboard import time_step
+
         b, writer = self.b, self.writer
         for k in range(self.written, len(times)):
+            step = time_step(times[k])
             p = samples["x"][k][b][..., self.position_indices]  # (M, 2)
             iu = torch.triu_indices(p.shape[0], p.shape[0], 1)
             colliding = int((torch.cdist(p, p)[iu[0], iu[1]] < self.radius).sum())
-            writer.add_scalar("swarm/min_pair_distance", float(samples["min_pair"][k][b]), k)
-            writer.add_scalar("swarm/colliding_pairs", colliding, k)
-            writer.add_scalar("swarm/mean_estimation_error", float(samples["err"][k][b]), k)
+            writer.add_scalar("swarm/min_pair_distance", float(samples["min_pair"][k][b]), step)
+            writer.add_scalar("swarm/colliding_pairs", colliding, step)
+            writer.add_scalar("swarm/mean_estimation_error", float(samples["err"][k][b]), step)
         writer.flush()
         self.written = len(times)
 

@@ -31,9 +31,11 @@ def _quantiles(values: list[float]) -> dict[str, float] | None:
 
 
 def aggregate(rows: list[dict]) -> dict:
-    """The per-mode figures of ``montecarlo.json`` from result rows of one mode (one row per scenario)."""
+    """The per-mode figures of ``montecarlo.json`` from result rows of one mode (one row per scenario); a scenario
+    collides when its ``collisions`` (a swarm's: pairs of controlled agents) or, in a swarm, its
+    ``external_collisions`` (an agent and an uncontrolled agent) are not empty."""
     n = len(rows)
-    collided = sum(1 for r in rows if r["metrics"]["collisions"])
+    collided = sum(1 for r in rows if r["metrics"]["collisions"] or r["metrics"].get("external_collisions"))
     reached = sum(1 for r in rows if r["metrics"]["reached_goal"])
     times = [r["metrics"]["time_to_goal"] for r in rows if r["metrics"]["time_to_goal"] is not None]
     validity = [r["metrics"]["bound_validity"] for r in rows if r["metrics"]["bound_validity"] is not None]

@@ -161,7 +161,8 @@ class SwarmConfig(ScenarioConfig):
 
     def build_observers(self, zhat0: torch.Tensor | None = None, module: nn.Module | None = None) -> ObserverBank:
         """Every agent's observer bank of the others: ``batch M`` banks (agent-major per scenario) of the
-        ``M - 1 + K`` agents each observes (:func:`~aicbf_torch.sim.swarm.gather_neighbours`)."""
+        ``M - 1 + K`` agents each observes (:func:`~aicbf_torch.sim.swarm.gather_neighbours`); ``zhat0`` broadcasts to
+        ``(batch M, M - 1 + K, n)``."""
         m = self.n_controlled
         return self.observer.build(self.batch * m, m - 1 + self.n_agents, zhat0=zhat0, dtype=self.torch_dtype,
                                    device=self.device, module=module)

@@ -118,9 +118,15 @@ def check_arguments(config: object, *, network: object = None, bank: object = No
     if network is not None and not isinstance(network, nn.Module):
         raise ConfigError(f"network must be a torch.nn.Module mapping (..., n) to (..., n), got a {kind(network)}")
     if bank is not None and not isinstance(bank, ObserverBank):
-        hint = (f"load it with load_observer({bank!r}, batch=config.batch)[0]" if isinstance(bank, str) else
-                "build one with config.build_observers() or load one with load_observer(path)[0]")
+        hint = (f"warm-start it with aicbf_torch.training.warm_start_bank(config, {bank!r}), which builds the bank "
+                "the scenario needs (load_observer(path)[0] reads a checkpoint as saved)" if isinstance(bank, str)
+                else "build one with config.build_observers() or warm-start one with warm_start_bank(config, path) "
+                "(load_observer(path)[0] reads a checkpoint as saved)")
         raise ConfigError(f"bank must be an ObserverBank, got a {kind(bank)}: {hint}")
+    if network is not None and bank is not None:
+        raise ConfigError("network= and bank= both give the observers' network; pass the bank alone, built with "
+                          "your network (warm_start_bank(config, path, module=network) or "
+                          "config.build_observers(module=network))")
     if scenarios is not None:
         if isinstance(scenarios, (str, bytes)) or is_config(scenarios) or not isinstance(scenarios, Sequence):
             raise ConfigError(f"scenarios must be a list of ScenarioConfig, got a {kind(scenarios)}")
@@ -130,10 +136,11 @@ def check_arguments(config: object, *, network: object = None, bank: object = No
                               "each with get_scenario(family, seed=s)")
 
 
-def check_start_stability(bank: ObserverBank) -> None:
+def check_start_stability(bank: ObserverBank, agents_per_scenario: int = 1) -> None:
     """Refuse a user network whose observer is unstable at the initial estimates: the largest real part of the
     eigenvalues of its linearisation ``A_c + dN/dzhat`` is positive, so the estimates run away before any
-    learning (an untrained network should start at or near ``N = 0``)."""
+    learning (an untrained network should start at or near ``N = 0``). ``agents_per_scenario``: a swarm's ``M``
+    (its bank's batch is ``B M``), for the message."""
     jac = bank.field_jacobian(bank.zhat).detach()
     if not bool(torch.isfinite(jac).all()):
         raise ConfigError("the user network's Jacobian dN/dzhat at the initial estimates holds NaN or Inf; check its "
@@ -143,8 +150,10 @@ def check_start_stability(bank: ObserverBank) -> None:
     if worst > 0:
         b, i = divmod(int(eig.argmax()), eig.shape[1])
         network = getattr(bank.approximator, "user_class", type(bank.approximator).__name__)
+        where = (f"scenario {b}, agent {i}" if agents_per_scenario == 1 else
+                 f"scenario {b // agents_per_scenario}, agent {b % agents_per_scenario}'s observer of its agent {i}")
         raise ConfigError(f"the observer with network {network} is unstable at its initial estimates: A_c + "
-                          f"dN/dzhat has an eigenvalue with real part {worst:.3g} 1/s > 0 (scenario {b}, agent {i}), "
+                          f"dN/dzhat has an eigenvalue with real part {worst:.3g} 1/s > 0 ({where}), "
                           "so its estimates run away before any learning; start the network at N = 0 (zero its "
                           "last layer, as the README's recipe does) or scale its output down")
 
@@ -556,7 +565,12 @@ def run_simulation(sim: Simulation, progress: bool = False, timer: StepTimer | N
     """Run ``sim`` for ``config.T`` seconds; see the module docstring for one step. ``timer`` collects the
     wall time of each section of the steps. ``on_samples(times, samples)`` is called every ``samples_every``
     steps and after the last one with the samples recorded so far (``times`` [s], ``{field: [(B, ...)]}``,
-    both growing; e.g. :class:`aicbf_torch.logging.tensorboard.LiveEvents`)."""
+    both growing; e.g. :class:`aicbf_torch.logging.tensorboard.LiveEvents`). A built swarm
+    (:class:`~aicbf_torch.sim.swarm.Swarm`) runs its own loop, :meth:`~aicbf_torch.sim.swarm.SwarmLoop.run`."""
+    if not isinstance(sim, Simulation):
+        if timer is not None:
+            raise ConfigError("the step timer times the single-agent loop's sections; run a swarm without timer=")
+        return sim.run(progress=progress, on_samples=on_samples, samples_every=samples_every)
     cfg = sim.config
     parts = prepare(sim)
     section = timer if timer is not None else _NoTimer()

@@ -248,10 +248,10 @@ def build_swarm(config: SwarmConfig, *, network: nn.Module | None = None,
     ``network`` and ``barrier`` are those of :func:`~aicbf_torch.sim.closed_loop.build_simulation`: a user
     approximator for every agent's observers (one copy of its weights per (scenario, agent, observed agent)),
     and a user one-pair barrier for every agent's rows against each agent it observes (modes ``aicbf``,
-    ``cbf`` and ``oracle``; the true-state metrics then read it too). ``bank``: every agent's observers warm-started
-    (:meth:`~aicbf_torch.scenarios.swarm.SwarmConfig.build_observers`' shape ``(B M, M - 1 + K)``, e.g. the trained
-    bank of an earlier run of this swarm, ``result.bank``, or one loaded from its checkpoint); its estimates are reset
-    to the scenario's."""
+    ``cbf`` and ``oracle``; the summary's ``min_true_h`` reads it on the true states). ``bank``: every agent's
+    observers warm-started (:meth:`~aicbf_torch.scenarios.swarm.SwarmConfig.build_observers`' shape
+    ``(B M, M - 1 + K)``, e.g. the trained bank of an earlier run of this swarm, ``result.bank``, or one loaded from
+    its checkpoint); its estimates are reset to the scenario's."""
     from .closed_loop import check_arguments, check_start_stability
 
     check_arguments(config, network=network, bank=bank, scenarios=scenarios)
@@ -316,7 +316,7 @@ def build_swarm(config: SwarmConfig, *, network: nn.Module | None = None,
     if bank is None:
         bank = cfg.observer.build(B * M, M - 1 + K, zhat0=zhat0, dtype=dtype, device=device, module=network)
         if network is not None:
-            check_start_stability(bank)
+            check_start_stability(bank, agents_per_scenario=M)
     else:
         bank = bank.to(**tensor)
         if (bank.batch, bank.n_agents) != (B * M, M - 1 + K):
@@ -449,7 +449,7 @@ class SwarmLoop:
         step, self.history = control_step(sim, self.parts, x, z, z_dot, y, y_dot, tt, self.history, u_nom=u_nom,
                                           reading=reading, k=self.k)
         self.metrics.update(k=self.k, t=self.t, x=x, e=self.e, z=z, zhat=step.zhat, result=step.result,
-                            own_barrier=controller.barrier)
+                            own_barrier=controller.barrier, h_true=step.h_true)
         self.last = step
         return step
 

@@ -7,15 +7,17 @@ Per batch entry (scenario):
   ``collision_names``); pairs with an external agent ``(i, k)`` in ``external_collisions``.
 - **min pair distance**: the smallest true distance between two controlled agents (``min_pair_distance``)
   and between any two agents, external ones included (``min_true_distance``).
-
-Distances and collisions are judged on the continuous trajectories, as for a single agent: at every sample and
-inside every integration step (:meth:`SwarmMetrics.update_inside`, the cubic Hermite interpolants of
-:func:`~aicbf_torch.sim.metrics.distances_inside`); ``collision_steps`` counts the samples with a pair in contact.
 - **success** (``reached_goal``): every controlled agent within ``goal_tolerance`` of its goal at ``T``.
 - **time to goal** per agent: the first time it came within ``goal_tolerance`` (``None``: never);
   ``time_to_goal`` is the swarm's, the last agent's (``None`` unless every agent arrived).
 - **deadlock**: an agent slower than ``swarm.rest_speed`` and farther than ``goal_tolerance`` from its
   goal for ``swarm.deadlock_time`` seconds in a row counts as deadlocked (``deadlocked_agents``).
+- **min true h**: the least safety barrier on the true states over every agent's observed agents
+  (``min_true_h``; a user barrier's where one is given).
+
+Distances and collisions are judged on the continuous trajectories, as for a single agent: at every sample and
+inside every integration step (:meth:`SwarmMetrics.update_inside`, the cubic Hermite interpolants of
+:func:`~aicbf_torch.sim.metrics.distances_inside`); ``collision_steps`` counts the samples with a pair in contact.
 """
 
 from __future__ import annotations
@@ -80,7 +82,7 @@ class SwarmMetrics:
         self.r, self.tol, self.dt = cfg.safety_radius, cfg.goal_tolerance, cfg.dt
         self.rest_speed, self.rest_time = cfg.swarm.rest_speed, cfg.swarm.deadlock_time
         inf = torch.full((B,), math.inf, dtype=like.dtype, device=like.device)
-        self.min_pair, self.min_any = inf.clone(), inf.clone()
+        self.min_pair, self.min_any, self.min_h_true = inf.clone(), inf.clone(), inf.clone()
         self.pairs = torch.zeros(B, M, M, dtype=torch.bool, device=like.device)
         self.ext_pairs = torch.zeros(B, M, K, dtype=torch.bool, device=like.device)
         self.first_collision = torch.full((B,), math.nan, dtype=like.dtype)
@@ -110,9 +112,12 @@ class SwarmMetrics:
         return ((speed < self.rest_speed) & (self._goal_distance(x) > self.tol)).reshape(-1)
 
     def update(self, *, k: int, t: float, x: torch.Tensor, e: torch.Tensor, z: torch.Tensor, zhat: torch.Tensor,
-               result: QPResult, own_barrier: Barrier) -> None:
-        """Fold in one step: ``x (B M, n)``, ``e (B, K, n)``, ``z``, ``zhat (B M, N, n)`` and the QPs' result."""
+               result: QPResult, own_barrier: Barrier, h_true: torch.Tensor | None = None) -> None:
+        """Fold in one step: ``x (B M, n)``, ``e (B, K, n)``, ``z``, ``zhat (B M, N, n)``, the QPs' result and the
+        safety barrier on the true states ``h_true (B M, N)`` (no margin)."""
         B, M = self.B, self.M
+        if h_true is not None and h_true.numel():
+            self.min_h_true = torch.minimum(self.min_h_true, h_true.reshape(B, -1).amin(-1).to(self.min_h_true))
         X = x.reshape(B, M, -1)
         p = X[..., self.pos]  # (B, M, k)
         d = torch.cdist(p, p)  # (B, M, M)
@@ -236,6 +241,7 @@ class SwarmMetrics:
                 first_collision_time=None if math.isnan(self.first_collision[b]) else float(self.first_collision[b]),
                 min_pair_distance=_finite(self.min_pair[b]),
                 min_true_distance=_finite(self.min_any[b]),
+                min_true_h=_finite(self.min_h_true[b]),
                 reached_goal=bool(all(final_ok)),
                 agents_at_goal=int(sum(final_ok)),
                 agents_reached=int(sum(reached)),

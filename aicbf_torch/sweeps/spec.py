@@ -387,6 +387,10 @@ def parse_sweep(data: Mapping[str, Any], source: str = "", base_overrides: Mappi
         base_cfg = get_scenario(scenario)
     except AicbfError as exc:
         raise SweepError(f"{where}sweep.scenario = {scenario!r}: {exc}") from exc
+    if montecarlo is None and getattr(base_cfg, "swarm", None) is not None:
+        raise SweepError(f"{where}sweep.scenario = {scenario!r} is a swarm: a plain sweep measures one agent's "
+                         "estimates of its external agents; judge a swarm's configurations in closed loop with a "
+                         f"[montecarlo] table (family = {scenario!r}, seeds = \"0:20\", modes = [\"raicbf\"])")
 
     method = settings.get("method", "grid")
     if method not in METHODS:
