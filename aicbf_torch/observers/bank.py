@@ -21,6 +21,17 @@ from .design import (
 MODEL_REFERENCES = ("origin", "initial_estimate")
 
 
+def largest_eigenvalue(matrices: torch.Tensor, *, symmetric: bool = False,
+                       nonfinite: float = float("nan")) -> torch.Tensor:
+    """``(...)``: the largest eigenvalue (its real part; ``symmetric`` matrices by ``eigvalsh``) of each matrix of
+    ``matrices (..., k, k)``, and ``nonfinite`` for a matrix holding NaN or Inf, which the eigen solvers refuse."""
+    finite = torch.isfinite(matrices).all(-1).all(-1)
+    safe = torch.where(finite[..., None, None], matrices, torch.zeros_like(matrices))
+    values = torch.linalg.eigvalsh(safe) if symmetric else torch.linalg.eigvals(safe).real
+    top = values.amax(-1)
+    return torch.where(finite, top, torch.full_like(top, nonfinite))
+
+
 class ObserverBank(nn.Module):
     """N adaptive observers per scenario, B scenarios, one batched computation.
 
@@ -186,9 +197,7 @@ class ObserverBank(nn.Module):
             rows.append(torch.cat([g.reshape(B, N, -1) for g in grads if g is not None], dim=-1))
         jac = torch.stack(rows, dim=-2)  # (B, N, n, P): dN_j / dtheta
         gram = self.C @ (jac @ jac.transpose(-1, -2)) @ self.C.T  # (B, N, p, p)
-        finite = torch.isfinite(gram).all(-1).all(-1)  # (B, N): the eigen solver refuses NaN matrices
-        top = torch.linalg.eigvalsh(torch.where(finite[..., None, None], gram, torch.zeros_like(gram))).amax(-1)
-        return torch.where(finite, top, torch.full_like(top, float("nan")))
+        return largest_eigenvalue(gram, symmetric=True)
 
     # -- checks ------------------------------------------------------------------------------
     def nonfinite_problem(self, zhat: torch.Tensor | None = None) -> str | None:

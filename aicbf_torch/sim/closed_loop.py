@@ -48,7 +48,7 @@ from ..exporting import exported
 from ..laws.base import ObserverLaw, viewable
 from ..laws.derivatives import OutputDerivative
 from ..modes import ESTIMATE_MODES, ROBUST_MODES
-from ..observers.bank import ObserverBank
+from ..observers.bank import ObserverBank, largest_eigenvalue
 from ..resources import check_resources
 from ..sensing import Reading, Sensor, stream_seed
 from .metrics import RunningMetrics
@@ -145,7 +145,7 @@ def check_start_stability(bank: ObserverBank, agents_per_scenario: int = 1) -> N
     if not bool(torch.isfinite(jac).all()):
         raise ConfigError("the user network's Jacobian dN/dzhat at the initial estimates holds NaN or Inf; check its "
                           "forward at the scenario's states")
-    eig = torch.linalg.eigvals(jac).real.amax(-1)  # (B, N)
+    eig = largest_eigenvalue(jac)  # (B, N)
     worst = float(eig.amax())
     if worst > 0:
         b, i = divmod(int(eig.argmax()), eig.shape[1])

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from ..control.qp import QPStatus
+from ..observers.bank import largest_eigenvalue
 
 OWN_BARRIER_TOL = 1e-3
 """A step counts in ``own_barrier_negative_steps`` when the controller's own barrier is below ``-OWN_BARRIER_TOL``:
@@ -112,11 +113,8 @@ class RunningMetrics:
 
     def update_stability(self, jacobian: torch.Tensor) -> None:
         """Fold in the observers' linearisation ``A_c + dN/dzhat`` ``(B, N, n, n)``: its largest real eigenvalue."""
-        jac = jacobian.detach()
-        finite = torch.isfinite(jac).all(-1).all(-1)  # (B, N): the eigen solver refuses NaN matrices
-        eig = torch.linalg.eigvals(torch.where(finite[..., None, None], jac, torch.zeros_like(jac))).real.amax(-1)
-        eig = torch.where(finite, eig, torch.full_like(eig, float("inf"))).to(self.max_real_eig.dtype)  # (B, N)
-        torch.maximum(self.max_real_eig, eig, out=self.max_real_eig)
+        eig = largest_eigenvalue(jacobian.detach(), nonfinite=float("inf"))  # (B, N)
+        torch.maximum(self.max_real_eig, eig.to(self.max_real_eig.dtype), out=self.max_real_eig)
 
     def update_bounds(self, valid_v: torch.Tensor, valid_a: torch.Tensor, model: torch.Tensor,
                       valid_p: torch.Tensor | None = None) -> None:
