@@ -58,6 +58,7 @@ from .signals import SignalSource
 from .step import ControlHalf, Plant, PlantWithInside, true_pair_values
 
 if TYPE_CHECKING:
+    from ..control.config import ControllerConfig
     from ..scenarios.config import ScenarioConfig
     from .swarm import Swarm, SwarmResult
 
@@ -186,9 +187,7 @@ def build_simulation(
         batch_scenarios([config.replace(batch=1), *scenarios])  # the settings must agree with config's
         config = batch_scenarios(scenarios)
     check_resources(config)
-    if barrier is not None and config.mode in ROBUST_MODES:
-        raise ConfigError(f"mode {config.mode!r} builds its own robust position rows and takes no user barrier; "
-                          "pass the barrier with mode 'aicbf', 'cbf' or 'oracle'")
+    check_user_barrier(config, barrier)
     dtype, device = config.torch_dtype, torch.device(config.device)
     B, N = config.batch, config.n_agents
     ext_cfg = config.external
@@ -235,19 +234,8 @@ def build_simulation(
     nominal = PDNominal(x_goal if distinct_goals else x_goal[0], kp=config.nominal_kp,
                         kv=config.nominal_kv).to(**tensor)
     controller_cfg = config.controller_config()
-    use_user_barrier = barrier is not None and config.mode != "none"
-    controller = SafetyController(local, nominal, controller_cfg, barrier=barrier if use_user_barrier else None)
-    if barrier is not None:
-        safety_barrier = as_barrier(barrier)
-    else:
-        safety_barrier = make_barrier(
-            config.safety_barrier_name,
-            options=config.safety_barrier_options,
-            r_min=controller_cfg.r_min,
-            alpha1=make_class_k(controller_cfg.hocbf_class_k, controller_cfg.hocbf_gain),
-            position_indices=controller_cfg.position_indices,
-            velocity_indices=controller_cfg.velocity_indices,
-        )
+    rows_barrier, safety_barrier = barriers_of(config, controller_cfg, barrier)
+    controller = SafetyController(local, nominal, controller_cfg, barrier=rows_barrier)
     return Simulation(
         config=config,
         local=local,
@@ -264,6 +252,31 @@ def build_simulation(
         configs=list(scenarios) if scenarios is not None else None,
         sensor=build_sensor(config, scenarios, like=x0),
     )
+
+
+UserBarrier = Barrier | Callable[..., torch.Tensor]
+"""A barrier of the user's: a :class:`~aicbf_torch.barriers.base.Barrier` or a one-pair torch function."""
+
+
+def check_user_barrier(config: ScenarioConfig, barrier: UserBarrier | None) -> None:
+    """Refuse a user barrier in a robust mode, whose rows are its own robust position rows."""
+    if barrier is not None and config.mode in ROBUST_MODES:
+        raise ConfigError(f"mode {config.mode!r} builds its own robust position rows and takes no user barrier; "
+                          "pass the barrier with mode 'aicbf', 'cbf' or 'oracle'")
+
+
+def barriers_of(config: ScenarioConfig, controller_cfg: ControllerConfig, barrier: UserBarrier | None
+                ) -> tuple[UserBarrier | None, Barrier]:
+    """``(rows, safety)``: the user barrier the controller's rows use (``None``: the configured one; mode ``none``
+    has no rows), and the safety barrier the true-state metrics read (the user's, else the scenario's
+    ``safety_barrier_name``)."""
+    if barrier is not None:
+        return (barrier if config.mode != "none" else None), as_barrier(barrier)
+    return None, make_barrier(config.safety_barrier_name, options=config.safety_barrier_options,
+                              r_min=controller_cfg.r_min,
+                              alpha1=make_class_k(controller_cfg.hocbf_class_k, controller_cfg.hocbf_gain),
+                              position_indices=controller_cfg.position_indices,
+                              velocity_indices=controller_cfg.velocity_indices)
 
 
 def build_sensor(config: ScenarioConfig, scenarios: Sequence[ScenarioConfig] | None, like: torch.Tensor,

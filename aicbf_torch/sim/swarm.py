@@ -44,9 +44,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from ..barriers.base import Barrier, as_barrier
-from ..barriers.class_k import make_class_k
-from ..barriers.library import make_barrier
+from ..barriers.base import Barrier
 from ..barriers.lie import BarrierRows
 from ..control.controller import SafetyController
 from ..control.nominal import PDNominal
@@ -252,14 +250,12 @@ def build_swarm(config: SwarmConfig, *, network: nn.Module | None = None,
     observers warm-started (:meth:`~aicbf_torch.scenarios.swarm.SwarmConfig.build_observers`' shape
     ``(B M, M - 1 + K)``, e.g. the trained bank of an earlier run of this swarm, ``result.bank``, or one loaded from
     its checkpoint); its estimates are reset to the scenario's."""
-    from .closed_loop import check_arguments, check_start_stability
+    from .closed_loop import barriers_of, check_arguments, check_start_stability, check_user_barrier
 
     check_arguments(config, network=network, bank=bank, scenarios=scenarios)
     if getattr(config, "swarm", None) is None:
         raise ConfigError(f"scenario {config.name!r} is not a swarm scenario; run it with aicbf_torch.sim.simulate")
-    if barrier is not None and config.mode in ROBUST_MODES:
-        raise ConfigError(f"mode {config.mode!r} builds its own robust position rows and takes no user barrier; "
-                          "pass the barrier with mode 'aicbf', 'cbf' or 'oracle'")
+    check_user_barrier(config, barrier)
     if barrier is not None and config.swarm.sharing == "reciprocal" and config.mode != "none":
         raise ConfigError("swarm.sharing = 'reciprocal' splits the shipped position rows exactly and takes no user "
                           "barrier; use swarm.sharing='half' or 'none' with a barrier of your own")
@@ -329,8 +325,8 @@ def build_swarm(config: SwarmConfig, *, network: nn.Module | None = None,
     distinct = bool((x_goal != x_goal[:1]).any()) or (M > 1 and cfg.swarm.detour_angle > 0)
     nominal = PDNominal(x_goal if distinct else x_goal[0], kp=cfg.nominal_kp, kv=cfg.nominal_kv).to(**tensor)
     controller_cfg = cfg.controller_config()
-    user_barrier = barrier if barrier is not None and cfg.mode != "none" else None
-    controller = SwarmController(local, nominal, controller_cfg, barrier=user_barrier)
+    rows_barrier, safety_barrier = barriers_of(cfg, controller_cfg, barrier)
+    controller = SwarmController(local, nominal, controller_cfg, barrier=rows_barrier)
     if cfg.swarm.sharing != "none" and M > 1:
         share = torch.ones(B * M, M - 1 + K, **tensor)
         share[:, : M - 1] = 0.5
@@ -338,14 +334,6 @@ def build_swarm(config: SwarmConfig, *, network: nn.Module | None = None,
             controller.reciprocal = share < 1.0
         elif cfg.mode != "oracle":  # under half the oracle, which reads the others' accelerations, splits nothing
             controller.share = share
-    if barrier is not None:
-        safety_barrier = as_barrier(barrier)
-    else:
-        safety_barrier = make_barrier(cfg.safety_barrier_name, options=cfg.safety_barrier_options,
-                                      r_min=controller_cfg.r_min,
-                                      alpha1=make_class_k(controller_cfg.hocbf_class_k, controller_cfg.hocbf_gain),
-                                      position_indices=controller_cfg.position_indices,
-                                      velocity_indices=controller_cfg.velocity_indices)
     neighbours = NeighbourDynamics(local, external_rows, index, B, local.input_dim, x0).to(**tensor)
     sim = Simulation(config=flat, local=local, external=neighbours, bank=bank, law=law if cfg.learning else None,
                      derivative=derivative, controller=controller, safety_barrier=safety_barrier, x0=x0, z0=z0,
