@@ -173,13 +173,10 @@ class LiveSwarmEvents:
                  flush_every: int | None = None, b: int = 0) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
-        from .tensorboard import FLUSH_EVERY
+        from .tensorboard import FLUSH_EVERY, checked_flush_every
 
-        flush_every = FLUSH_EVERY if flush_every is None else flush_every
-        if isinstance(flush_every, bool) or not isinstance(flush_every, int) or flush_every < 1:
-            raise ConfigError(f"the TensorBoard flush interval must be a positive number of steps, got "
-                              f"{flush_every!r}; e.g. {FLUSH_EVERY}")
-        self.flush_every, self.radius, self.b = flush_every, float(safety_radius), b
+        self.flush_every = checked_flush_every(FLUSH_EVERY if flush_every is None else flush_every)
+        self.radius, self.b = float(safety_radius), b
         self.position_indices = list(position_indices)
         self.log_dir = Path(log_dir)
         self.writer = SummaryWriter(str(self.log_dir))

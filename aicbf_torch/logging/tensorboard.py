@@ -81,6 +81,14 @@ _PER_AGENT = (
 )
 
 
+def checked_flush_every(flush_every: object) -> int:
+    """``flush_every`` (control steps between two writes of live events), refused unless a positive integer."""
+    if isinstance(flush_every, bool) or not isinstance(flush_every, int) or flush_every < 1:
+        raise ConfigError(f"the TensorBoard flush interval must be a positive number of steps, got "
+                          f"{flush_every!r}; e.g. {FLUSH_EVERY}")
+    return flush_every
+
+
 def time_step(t: float) -> int:
     """The TensorBoard ``step`` of simulated time ``t`` [s]: ``round(1000 t)``, simulated milliseconds."""
     return int(round(1000.0 * float(t)))
@@ -378,10 +386,7 @@ class LiveEvents:
 
     def __init__(self, log_dirs: Sequence[str | Path], x_goal: torch.Tensor, position_indices: Sequence[int],
                  flush_every: int = FLUSH_EVERY, measurements: bool = False) -> None:
-        if isinstance(flush_every, bool) or not isinstance(flush_every, int) or flush_every < 1:
-            raise ConfigError(f"the TensorBoard flush interval must be a positive number of steps, got "
-                              f"{flush_every!r}; e.g. {FLUSH_EVERY}")
-        self.flush_every = flush_every
+        self.flush_every = checked_flush_every(flush_every)
         origin = time.time()
         self.logs = [EventLog(d, origin=origin) for d in log_dirs]
         self.x_goal = x_goal

@@ -109,14 +109,10 @@ def run_chunk(chunk: Chunk, network: Callable[[], Any] | None = None) -> list[di
     import torch
 
     from ..scenarios import get_scenario
+    from ..sim.closed_loop import simulate
     from .swarm import SWARM_ROW_KEYS, is_swarm_family
 
-    if is_swarm_family(chunk.family):
-        from ..sim.swarm import simulate_swarm as run
-        keys = SWARM_ROW_KEYS
-    else:
-        from ..sim.closed_loop import simulate as run
-        keys = ROW_KEYS
+    keys = SWARM_ROW_KEYS if is_swarm_family(chunk.family) else ROW_KEYS
     from ..modes import split_mode
 
     torch.set_num_threads(1)
@@ -131,7 +127,7 @@ def run_chunk(chunk: Chunk, network: Callable[[], Any] | None = None) -> list[di
     started = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        result = run(configs[0], scenarios=configs, **({} if network is None else {"network": network()}))
+        result = simulate(configs[0], scenarios=configs, **({} if network is None else {"network": network()}))
     wall = time.perf_counter() - started
     notes = sorted({str(w.message).split(";")[0] for w in caught})
     rows = []
